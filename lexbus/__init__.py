@@ -1,0 +1,1 @@
+"""lexbus: the console entry point of the project (see ``lexbus --help``)."""
