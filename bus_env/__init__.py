@@ -1,5 +1,25 @@
-"""bus_env: the world of a self-driving transit bus as Gymnasium environments."""
+"""bus_env: the world of a self-driving transit bus as Gymnasium environments.
 
+Importing it registers ``BusDecel-v0`` (also reachable as ``gym.make("bus_env:BusDecel-v0")``
+without a prior import).
+"""
+
+from gymnasium.envs.registration import register, registry
+
+from bus_env.observation import OBSERVATION_FIELDS, ObservationView
 from bus_env.params import BusParams
 
-__all__ = ["BusParams"]
+if "BusDecel-v0" not in registry:
+    register(id="BusDecel-v0", entry_point="bus_env.env:BusDecelEnv")
+
+
+def __getattr__(name: str) -> object:
+    # BusDecelEnv lazily, so `import bus_env` stays light for code that only needs params.
+    if name == "BusDecelEnv":
+        from bus_env.env import BusDecelEnv
+
+        return BusDecelEnv
+    raise AttributeError(f"module 'bus_env' has no attribute {name!r}")
+
+
+__all__ = ["BusDecelEnv", "BusParams", "OBSERVATION_FIELDS", "ObservationView"]

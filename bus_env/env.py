@@ -1,0 +1,597 @@
+"""``BusDecel-v0``: a self-driving transit bus decelerating comfortably and safely.
+
+The Gymnasium environment around :mod:`bus_env.dynamics` (the bus), :mod:`bus_env.scenario`
+(the road) and :mod:`bus_env.passengers` (who stands inside). See :class:`BusDecelEnv`.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import struct
+from collections.abc import Mapping
+from dataclasses import fields
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from bus_env.dynamics import (
+    LongitudinalDynamics,
+    PhysicalLimits,
+    Segment,
+    make_actuator,
+)
+from bus_env.observation import OBSERVATION_FIELDS, ObservationView, observation_bounds
+from bus_env.params import BusParams
+from bus_env.scenario import (
+    PAPER_FIG9_TIME_LIMIT,
+    PAPER_NOMINAL_SPEED,
+    PAPER_ROUTE_LENGTH,
+    SCENARIO_NAMES,
+    SPAWN_MODELS,
+    ScenarioConfig,
+    World,
+    named_world,
+    random_world,
+)
+
+_INF = math.inf
+
+_DEFAULT_REWARD: dict[str, float] = {
+    "progress": 1.0,
+    "overspeed": 1.0,
+    "comfort": 1.0,
+    "safety": 10.0,
+    "jerk": 0.05,
+    "passenger_step": 1.0,
+    "passenger_fall": 20.0,
+    "collision": 50.0,
+    "collision_energy": 100.0,
+    "red_light": 20.0,
+    "missed_stop": 10.0,
+    "arrival": 10.0,
+}
+
+_DEFAULT_RENDER: dict[str, Any] = {
+    "width": 800,
+    "height": 240,
+    "view_behind": 25.0,
+    "view_ahead": 125.0,
+}
+
+# Keys whose value is a dict validated by a dataclass (so no fixed default keys to merge over).
+_OPEN_KEYS = ("params", "passengers", "actuator")
+_OPTION_KEYS = ("scenario", "time_limit")
+
+
+def _excess(segments: list[Segment], limit: float) -> tuple[float, float, float]:
+    """(peak excess m/s^2, time above s, integral m/s) of max(0, |a| - limit) over segments.
+
+    Exact for the piecewise-linear acceleration of constant-jerk segments.
+    """
+    peak = 0.0
+    above = 0.0
+    area = 0.0
+    for d, a0, j in segments:
+        a1 = a0 + j * d
+        m = a0 if a0 >= a1 else a1
+        n = a0 if a0 <= a1 else a1
+        if m <= limit and -n <= limit:
+            continue
+        if m - limit > peak:
+            peak = m - limit
+        if -n - limit > peak:
+            peak = -n - limit
+        for p0, p1 in ((a0 - limit, a1 - limit), (-a0 - limit, -a1 - limit)):
+            if p0 >= 0.0 and p1 >= 0.0:
+                above += d
+                area += 0.5 * d * (p0 + p1)
+            elif p0 > 0.0 or p1 > 0.0:
+                hi = p0 if p0 > p1 else p1
+                tp = d * hi / abs(p1 - p0)
+                above += tp
+                area += 0.5 * tp * hi
+    return peak, above, area
+
+
+def _number(name: str, value: Any, *, positive: bool = True, allow_zero: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ValueError(f"config['{name}'] must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"config['{name}'] must be finite, got {value!r}")
+    if positive and (value < 0.0 or (value == 0.0 and not allow_zero)):
+        raise ValueError(f"config['{name}'] must be {'>=' if allow_zero else '>'} 0, "
+                         f"got {value!r}")
+    return value
+
+
+def _merge(base: dict[str, Any], update: Mapping[str, Any], path: str = "") -> dict[str, Any]:
+    """Merge ``update`` into a deep copy of ``base``; unknown keys are a ValueError."""
+    out = copy.deepcopy(base)
+    if not isinstance(update, Mapping):
+        raise ValueError(f"config{path} must be a dict, got {update!r}")
+    for key, value in update.items():
+        name = f"{path}.{key}" if path else str(key)
+        if key not in out:
+            raise ValueError(f"unknown config key '{name}'; valid: {', '.join(sorted(out))}")
+        if not path and key in _OPEN_KEYS:
+            if isinstance(value, Mapping) and isinstance(out[key], Mapping):
+                merged = dict(out[key])
+                merged.update(value)
+                out[key] = merged
+            else:
+                out[key] = copy.deepcopy(value)
+        elif isinstance(out[key], dict):
+            out[key] = _merge(out[key], value, name)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+class BusDecelEnv(gym.Env):
+    """
+    ## Description
+
+    A 12 m, 19 t self-driving transit bus drives along a one-lane route with standing passengers
+    on board (Mifsud, Ciocca & Wieber, "Comfortable and Safe Decelerations for a Self-Driving
+    Transit Bus", ICRA 2021). It should keep its desired speed as long as possible (LexP (3)),
+    stay below the comfort limit a_c = 1.23 m/s^2 on |a| whenever it can (eq. (4)), never exceed
+    the passenger-safety limit a_max = 3.7 m/s^2 unless told to avoid a collision at all cost
+    (Secs. III-IV), stop at red lights, bus stops and the terminal, and avoid obstacles that
+    appear suddenly, lead vehicles that brake, and pedestrians who step in (Sec. VII).
+
+    The bus is a triple integrator driven by piecewise-constant jerk (eq. (2), appendix (13)),
+    integrated exactly over each control period, never rolling backwards; the sudden drop of
+    deceleration when it stops reaches the passengers as a jolt (Sec. VI). Standing passengers
+    are simulated as linear inverted pendulums (Sec. II) who take recovery steps and may fall.
+    Optional actuator realism reproduces the paper's bus: 0.2 s delay, 0.42 m/s^2 extra
+    deceleration (Sec. VI).
+
+    ## Action Space
+
+    `Box(-1, 1, (1,), float32)`: the normalised jerk; jerk (m/s^3) = action * `max_jerk`, held
+    for `dt` s, then limited to the physical `limits.max_jerk`. Out-of-range actions are clipped
+    (`info["action_clipped"]`); a NaN or infinite action is a `ValueError`.
+
+    ## Observation Space
+
+    `Box(low, high, (25,), float32)` with named fields (`env.unwrapped.observation_fields`;
+    read them with `bus_env.observation.ObservationView`, never by hard-coded index):
+
+    - `time` (s) since the episode started;
+    - `speed` (m/s), `accel` (m/s^2, actual), `desired_speed` (m/s);
+    - `obstacle_present`, `obstacle_distance` (m): nearest obstacle ahead (object, person or a
+      lead vehicle's rear) within `sensor_range`, distance = `sensor_range` if none;
+      `obstacle_speed` (m/s), `obstacle_accel` (m/s^2): its motion, 0 if static;
+      `obstacle_is_person`, `obstacle_is_vehicle`: its kind;
+    - `stop_present`, `stop_distance` (m): next stop line the bus must stop at (a red/amber
+      light, an unserved bus stop, the terminal);
+    - `light_present`, `light_distance` (m), `light_is_red`, `light_time_to_change` (s): the
+      next traffic light;
+    - `pedestrian_present`, `pedestrian_distance` (m), `pedestrian_time_to_step_in` (s): the
+      next pedestrian on the sidewalk (Sec. VII);
+    - `light_is_amber`, `stop_is_terminal`, `dwell_remaining` (s): more about light and stop;
+    - `accel_command` (m/s^2): the commanded acceleration (differs from `accel` by the
+      actuator offset and delay, Sec. VI); `jerk` (m/s^3): the last commanded jerk;
+    - `position` (m): the bus front along the route.
+
+    ## Rewards
+
+    Per step, with the weights of `config["reward"]` (defaults in brackets), v̄ = Δx/dt:
+
+    - `progress` [1.0] * dt * min(v̄, v_des)/v_des: 1 per second driven at the desired speed;
+    - minus `overspeed` [1.0] * dt * max(0, v̄ - v_des)/v_des;
+    - minus `comfort` [1.0] * ∫ max(0, |a| - a_c) dt (m/s) and `safety` [10.0] *
+      ∫ max(0, |a| - a_max) dt, both exact over the step;
+    - minus `jerk` [0.05] * dt * (jerk / max_jerk)^2;
+    - minus `passenger_step` [1.0] per recovery step and `passenger_fall` [20.0] per fall;
+    - minus `collision` [50.0] + `collision_energy` [100.0] * E on a collision, E = ½ m v² the
+      impact energy in MJ (v relative to a lead vehicle; ~1.17 MJ at 40 km/h);
+    - minus `red_light` [20.0] for crossing a red stop line, `missed_stop` [10.0] for passing a
+      bus stop or the terminal without stopping; plus `arrival` [10.0] on arriving at the
+      terminal.
+
+    `info["cost"]` (safety-gymnasium convention, >= 0) counts the safety violations of the step:
+    collision + red-light violation + new passenger falls + 1 if |a| exceeded a_max.
+
+    ## Starting State
+
+    x = 0, a = 0 (commanded; with the actuator offset the actual one is -offset), speed = a
+    uniform fraction `initial_speed_ratio` of the desired speed (named scenarios: their own).
+    Without `options["scenario"]` (or `config["scenario"]`) the world is drawn from the spawn
+    models `obstacles`, `lead_vehicles`, `lights`, `pedestrians`, `bus_stops`; named scenarios
+    are the paper's (`paper-fig2` ... `paper-fig6`, `paper-fig9`, see `bus_env.scenario`).
+
+    ## Episode End
+
+    Terminated on a collision, on arriving stopped within `stop_tolerance` of the terminal, or on
+    passing the terminal beyond it; truncated at `time_limit` s (named scenarios: their own;
+    `options["time_limit"]` overrides).
+
+    ## Arguments
+
+    `gym.make("bus_env:BusDecel-v0", config={...}, render_mode=None | "rgb_array" | "human")`;
+    `config` is merged over `BusDecelEnv.default_config()` (nested dicts merged; unknown keys and
+    bad values are a `ValueError` naming them):
+
+    - `dt` [0.1] control period (s); `max_jerk` [10.0] action scale (m/s^3);
+    - `desired_speed` [11.11] (m/s); `initial_speed_ratio` [[1, 1]] fraction of it;
+    - `sensor_range` [100] (m); `time_limit` [180] (s); `route_length` [1000] (m);
+      `stop_tolerance` [1.0] (m) for serving a stop; `contact_tolerance` [0.001] (m): touching
+      an obstacle or stop line closer than this is not crossing it; `scenario` [None] default
+      named scenario;
+    - `params`: overrides of `BusParams` (a_c, a_max, bus mass, length, ...);
+    - `limits`: `PhysicalLimits` (max_jerk 10 m/s^3, max_traction_accel 1.5 m/s^2,
+      max_brake_decel 6.5 m/s^2, top_speed 13.89 m/s);
+    - `actuator`: "ideal" (default), "paper" (0.2 s, 0.42 m/s^2) or a dict of `ActuatorModel`
+      fields (delay, offset, noise_std);
+    - `passengers`: dict of `PassengerConfig` fields (merged over its defaults) or None to
+      disable the passenger simulation;
+    - `obstacles`, `lead_vehicles`, `lights`, `pedestrians`, `bus_stops`: spawn models (see
+      `bus_env.scenario`);
+    - `reward`: the weights above; `render`: width, height (px), view_behind, view_ahead (m).
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
+
+    observation_fields: tuple[str, ...] = OBSERVATION_FIELDS
+
+    def __init__(self, config: Mapping[str, Any] | None = None,
+                 render_mode: str | None = None) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, "
+                             f"got {render_mode!r}")
+        self.render_mode = render_mode
+        self._renderer: Any = None
+        self.configure(config or {})
+        self.scenario: World | None = None
+
+    # ------------------------------------------------------------------ configuration
+    @classmethod
+    def default_config(cls) -> dict[str, Any]:
+        """The default configuration (a fresh deep copy)."""
+        return {
+            "dt": 0.1,
+            "max_jerk": 10.0,
+            "desired_speed": PAPER_NOMINAL_SPEED,
+            "initial_speed_ratio": [1.0, 1.0],
+            "sensor_range": 100.0,
+            "time_limit": 180.0,
+            "route_length": 1000.0,
+            "stop_tolerance": 1.0,
+            "contact_tolerance": 1e-3,
+            "scenario": None,
+            "params": {},
+            "limits": {f.name: f.default for f in fields(PhysicalLimits)},
+            "actuator": "ideal",
+            "passengers": {},
+            **{k: m().as_dict() for k, m in SPAWN_MODELS.items()},
+            "reward": dict(_DEFAULT_REWARD),
+            "render": dict(_DEFAULT_RENDER),
+        }
+
+    def configure(self, config: Mapping[str, Any]) -> None:
+        """Merge ``config`` over the defaults, validate it and rebuild the components."""
+        cfg = _merge(self.default_config(), config)
+        self.config = cfg
+        self.dt = _number("dt", cfg["dt"])
+        self.max_jerk = _number("max_jerk", cfg["max_jerk"])
+        self.desired_speed = _number("desired_speed", cfg["desired_speed"])
+        self.sensor_range = _number("sensor_range", cfg["sensor_range"])
+        self.time_limit = _number("time_limit", cfg["time_limit"])
+        route = _number("route_length", cfg["route_length"])
+        tol = _number("stop_tolerance", cfg["stop_tolerance"])
+        contact = _number("contact_tolerance", cfg["contact_tolerance"], allow_zero=True)
+        ratio = cfg["initial_speed_ratio"]
+        if isinstance(ratio, (int, float)) and not isinstance(ratio, bool):
+            ratio = [ratio, ratio]
+        if not isinstance(ratio, (list, tuple)) or len(ratio) != 2:
+            raise ValueError(f"config['initial_speed_ratio'] must be a [low, high] pair, "
+                             f"got {ratio!r}")
+        lo = _number("initial_speed_ratio", ratio[0], allow_zero=True)
+        hi = _number("initial_speed_ratio", ratio[1], allow_zero=True)
+        if lo > hi:
+            raise ValueError(f"config['initial_speed_ratio'] must have low <= high, got {ratio!r}")
+        self._ratio = (lo, hi)
+        if cfg["scenario"] is not None and cfg["scenario"] not in SCENARIO_NAMES:
+            raise ValueError(f"config['scenario']: unknown scenario {cfg['scenario']!r}; "
+                             f"valid: {', '.join(SCENARIO_NAMES)}")
+        params = cfg["params"]
+        if isinstance(params, BusParams):
+            self.params = params
+        else:
+            if not isinstance(params, Mapping):
+                raise ValueError(f"config['params'] must be a dict, got {params!r}")
+            known = {f.name for f in fields(BusParams)}
+            for key in params:
+                if key not in known:
+                    raise ValueError(f"unknown config key 'params.{key}'; valid: "
+                                     f"{', '.join(sorted(known))}")
+            self.params = BusParams(**params)
+        try:
+            self.limits = PhysicalLimits(**cfg["limits"])
+        except ValueError as err:
+            raise ValueError(f"config['limits']: {err}") from None
+        try:
+            self.actuator = make_actuator(cfg["actuator"], self.params)
+        except ValueError as err:
+            raise ValueError(f"config['actuator']: {err}") from None
+        spawns = {}
+        for key, model in SPAWN_MODELS.items():
+            spawns[key] = model.from_dict(cfg[key])
+        self._scenario_config = ScenarioConfig(route, self.sensor_range, tol, contact, **spawns)
+        w = cfg["reward"]
+        for key, value in w.items():
+            _number(f"reward.{key}", value, allow_zero=True)
+        self._w = {k: float(v) for k, v in w.items()}
+        r = cfg["render"]
+        for key in ("width", "height"):
+            if not isinstance(r[key], int) or isinstance(r[key], bool) or r[key] < 16:
+                raise ValueError(f"config['render.{key}'] must be an int >= 16, got {r[key]!r}")
+        _number("render.view_behind", r["view_behind"], allow_zero=True)
+        _number("render.view_ahead", r["view_ahead"])
+        pcfg = cfg["passengers"]
+        self._passenger_config = None
+        if pcfg is not None:
+            from bus_env.passengers import PassengerConfig
+
+            if not isinstance(pcfg, Mapping):
+                raise ValueError(f"config['passengers'] must be a dict or None, got {pcfg!r}")
+            known = {f.name for f in fields(PassengerConfig)}
+            for key in pcfg:
+                if key not in known:
+                    raise ValueError(f"unknown config key 'passengers.{key}'; valid: "
+                                     f"{', '.join(sorted(known))}")
+            kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in pcfg.items()}
+            self._passenger_config = PassengerConfig(**kw)
+        self._build()
+
+    def _build(self) -> None:
+        self.dynamics = LongitudinalDynamics(self.limits, self.actuator, self.dt)
+        self.passengers: Any = None
+        if self._passenger_config is not None:
+            from bus_env.passengers import PassengerPopulation
+
+            self.passengers = PassengerPopulation(self._passenger_config, self.params)
+        sc = self._scenario_config
+        lim = self.limits
+        act = self.actuator
+        jerk = min(self.max_jerk, lim.max_jerk)
+        self._jerk_scale = self.max_jerk
+        lv = sc.lead_vehicles
+        ls = sc.lights
+        cycle = ls.green[1] + ls.amber[1] + ls.red[1]
+        self._ttc_cap = max(120.0, cycle)
+        route_hi = max(sc.route_length, PAPER_ROUTE_LENGTH) + sc.stop_tolerance \
+            + lim.top_speed * self.dt + 1.0
+        low, high = observation_bounds(
+            time_limit=max(self.time_limit, PAPER_FIG9_TIME_LIMIT) + self.dt,
+            top_speed=lim.top_speed,
+            accel_low=-lim.max_brake_decel,
+            accel_high=lim.max_traction_accel,
+            desired_speed=max(self.desired_speed, PAPER_NOMINAL_SPEED),
+            sensor_range=self.sensor_range,
+            obstacle_speed=max(lv.speed[1], 0.0),
+            obstacle_accel_low=-lv.brake_decel[1],
+            obstacle_accel_high=lv.resume_accel,
+            stop_tolerance=sc.stop_tolerance,
+            light_ttc=self._ttc_cap,
+            step_in_time=max(sc.pedestrians.time_to_step_in[1], 2.0),
+            dwell=max(sc.bus_stops.dwell[1], 1.0),
+            accel_command_low=-lim.max_brake_decel + act.offset - lim.max_jerk * act.delay,
+            accel_command_high=lim.max_traction_accel + act.offset + lim.max_jerk * act.delay,
+            jerk=jerk,
+            route_length=route_hi,
+        )
+        self._obs_low, self._obs_high = low, high
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.observation_view = ObservationView(self.observation_fields)
+        n = len(self.observation_fields)
+        self._pack = struct.Struct(f"={n}f").pack_into
+        self._buffer = bytearray(4 * n)
+        self._obs = np.frombuffer(self._buffer, dtype=np.float32)
+        w = self._w
+        self._w_progress = w["progress"]
+        self._w_overspeed = w["overspeed"]
+        self._w_comfort = w["comfort"]
+        self._w_safety = w["safety"]
+        self._w_jerk = w["jerk"]
+        self._w_step = w["passenger_step"]
+        self._w_fall = w["passenger_fall"]
+        self._w_collision = w["collision"]
+        self._w_energy = w["collision_energy"]
+        self._w_red = w["red_light"]
+        self._w_missed = w["missed_stop"]
+        self._w_arrival = w["arrival"]
+        self._comfort = self.params.comfort_accel
+        self._safety = self.params.safety_accel
+        self._mass = self.params.mass
+        self._steps = 0
+        self._time = 0.0
+        self._max_steps = 0
+        self._v_des = self.desired_speed
+        self._last_jerk = 0.0
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        options = dict(options or {})
+        for key in options:
+            if key not in _OPTION_KEYS:
+                raise ValueError(f"unknown reset option {key!r}; valid: {', '.join(_OPTION_KEYS)}")
+        name = options.get("scenario", self.config["scenario"])
+        seeds = self.np_random.integers(0, 2**63 - 1, size=4)
+        r_world, r_speed, r_pass, r_noise = (np.random.default_rng(int(s)) for s in seeds)
+        if name is None:
+            world = random_world(self._scenario_config, r_world)
+            v_des = self.desired_speed
+            lo, hi = self._ratio
+            v0 = v_des * (lo if lo == hi else float(r_speed.uniform(lo, hi)))
+            limit = self.time_limit
+        else:
+            if not isinstance(name, str) or name not in SCENARIO_NAMES:
+                raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(SCENARIO_NAMES)}")
+            world = named_world(name, self._scenario_config)
+            v_des = world.desired_speed if world.desired_speed is not None else self.desired_speed
+            v0 = world.initial_speed if world.initial_speed is not None else v_des
+            limit = world.time_limit if world.time_limit is not None else self.time_limit
+        if "time_limit" in options:
+            limit = _number("time_limit", options["time_limit"])
+        self.scenario = world
+        self._v_des = v_des
+        self.episode_time_limit = limit
+        self._max_steps = max(1, int(math.ceil(limit / self.dt - 1e-9)))
+        self._steps = 0
+        self._time = 0.0
+        self._last_jerk = 0.0
+        self.dynamics.reset(0.0, v0, 0.0, r_noise)
+        if self.passengers is not None:
+            self.passengers.reset(r_pass)
+        obs = self._observe()
+        dyn = self.dynamics
+        info = {"time": 0.0, "position": dyn.position, "speed": dyn.speed, "accel": dyn.accel,
+                "scenario": world.summary, "scenario_description": copy.deepcopy(world.description),
+                "cost": 0.0}
+        if self.render_mode == "human":
+            self.render()
+        return obs, info
+
+    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        try:
+            u = float(action.item())
+        except AttributeError:
+            arr = np.asarray(action, dtype=np.float64).reshape(-1)
+            if arr.size != 1:
+                raise ValueError(f"action must hold exactly one value, got {action!r}") from None
+            u = float(arr[0])
+        except (ValueError, TypeError):
+            raise ValueError(f"action must hold exactly one number, got {action!r}") from None
+        if u != u or u == _INF or u == -_INF:
+            raise ValueError(f"action must be finite, got {action!r}")
+        clipped = False
+        if u > 1.0:
+            u, clipped = 1.0, True
+        elif u < -1.0:
+            u, clipped = -1.0, True
+        dyn = self.dynamics
+        x0, v0 = dyn.position, dyn.speed
+        segments = dyn.step(u * self._jerk_scale)
+        jerk = dyn.applied_jerk
+        self._last_jerk = jerk
+        dt = self.dt
+        t0 = self._time
+        self._steps += 1
+        t1 = self._steps * dt
+        self._time = t1
+        x1 = dyn.position
+        world = self.scenario
+        assert world is not None, "call reset() before step()"
+        ev = world.step(t0, dt, x0, v0, segments, x1, dyn.speed, dyn.at_rest, dyn.rest_time)
+        c_peak, c_time, c_area = _excess(segments, self._comfort)
+        if c_peak > 0.0:
+            s_peak, s_time, s_area = _excess(segments, self._safety)
+        else:
+            s_peak = s_time = s_area = 0.0
+        pop = self.passengers
+        if pop is not None:
+            rep = pop.step(segments)
+            p_steps, p_falls, p_margin = rep.new_steps, rep.new_falls, rep.min_margin
+        else:
+            p_steps, p_falls, p_margin = 0, 0, 1.0
+        v_des = self._v_des
+        vbar = (x1 - x0) / dt
+        reward = self._w_progress * dt * (vbar if vbar < v_des else v_des) / v_des
+        if vbar > v_des:
+            reward -= self._w_overspeed * dt * (vbar - v_des) / v_des
+        reward -= self._w_comfort * c_area + self._w_safety * s_area + self._w_jerk * dt * u * u
+        if p_steps or p_falls:
+            reward -= self._w_step * p_steps + self._w_fall * p_falls
+        cost = float(p_falls) + (1.0 if s_time > 0.0 else 0.0)
+        terminated = False
+        if ev.collision:
+            energy = 0.5 * self._mass * ev.impact_speed * ev.impact_speed * 1e-6
+            reward -= self._w_collision + self._w_energy * energy
+            cost += 1.0
+            terminated = True
+        if ev.red_light:
+            reward -= self._w_red
+            cost += 1.0
+        if ev.stop_missed or ev.terminal_overshoot:
+            reward -= self._w_missed
+            terminated = terminated or ev.terminal_overshoot
+        if ev.arrived:
+            reward += self._w_arrival
+            terminated = True
+        truncated = not terminated and self._steps >= self._max_steps
+        obs = self._observe()
+        info = {
+            "cost": cost,
+            "collision": ev.collision,
+            "collision_kind": ev.collision_kind,
+            "impact_speed": ev.impact_speed,
+            "time": t1,
+            "position": x1,
+            "speed": dyn.speed,
+            "accel": dyn.accel,
+            "jerk": jerk,
+            "comfort_excess": c_peak,
+            "comfort_excess_time": c_time,
+            "safety_excess": s_peak,
+            "safety_excess_time": s_time,
+            "passenger_steps": p_steps,
+            "passenger_falls": p_falls,
+            "passenger_min_margin": p_margin,
+            "action_clipped": clipped,
+            "red_light_violation": ev.red_light,
+            "stop_served": ev.stop_served,
+            "stop_missed": ev.stop_missed,
+            "stop_error": ev.stop_error,
+            "arrived": ev.arrived,
+            "terminal_overshoot": ev.terminal_overshoot,
+            "scenario": world.summary,
+        }
+        if self.render_mode == "human":
+            self.render()
+        return obs, reward, terminated, truncated, info
+
+    def _observe(self) -> np.ndarray:
+        dyn = self.dynamics
+        world = self.scenario
+        assert world is not None
+        x = dyn.position
+        t = self._time
+        (o_p, o_d, o_v, o_a, o_pers, o_veh, s_p, s_d, l_p, l_d, l_red, l_ttc, p_p, p_d, p_t,
+         l_amb, s_term, dwell) = world.observe(t, x)
+        if l_ttc > self._ttc_cap:
+            l_ttc = self._ttc_cap
+        self._pack(self._buffer, 0, t, dyn.speed, dyn.accel, self._v_des, o_p, o_d, o_v, o_a,
+                   o_pers, o_veh, s_p, s_d, l_p, l_d, l_red, l_ttc, p_p, p_d, p_t, l_amb, s_term,
+                   dwell, dyn.accel_command, self._last_jerk, x)
+        return self._obs.copy()
+
+    # ------------------------------------------------------------------ rendering
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode= to "
+                            "gym.make (\"rgb_array\" or \"human\")")
+            return None
+        if self.scenario is None:
+            raise RuntimeError("call reset() before render()")
+        if self._renderer is None:
+            from bus_env.render import BusRenderer
+
+            r = self.config["render"]
+            self._renderer = BusRenderer(r["width"], r["height"], r["view_behind"],
+                                         r["view_ahead"], human=self.render_mode == "human",
+                                         fps=self.metadata["render_fps"])
+        return self._renderer.draw(self)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
