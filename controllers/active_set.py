@@ -1,0 +1,171 @@
+"""An exact primal active-set solver for the small dense QPs of a lexicographic hierarchy.
+
+    minimise  1/2 x^T H x + g^T x   subject to  l <= C x <= u      (H positive semi-definite)
+
+Why not only proxsuite: the levels of the paper's hierarchies are degenerate by nature: a slack
+level has no curvature in the motion variables (an LP in disguise), a speed level has rank-one
+curvature, and their optima are faces, not points. Measured here on the paper's Figs. 2-5,
+proxsuite 0.8 (eps_abs 1e-6..1e-10, with or without Tikhonov regularisation, with finite or
+infinite bounds) needed 10^4-10^5 iterations on such levels (0.2-10 s per plan), flagged
+feasible levels as primal infeasible, and stopped 1e-7-4e-2 m/s^2 away from the optimum. The
+hierarchy's QPs are tiny (n <= ~25, m <= ~80), and each starts from a known feasible point (the
+previous level's solution, with the slacks at the current violation), which is exactly what a
+primal active-set method needs. It terminates at an exact vertex/face of the active set (round-off
+only), and warm-started with the previous solve's working set it typically needs 0-2 iterations
+in closed loop. proxsuite remains the solver of the single, well-posed QP (11) and is available
+to :class:`controllers.lexqp.LexQP` as ``backend="proxsuite"``.
+
+Method (Nocedal & Wright, *Numerical Optimization*, Alg. 16.3, null-space variant): keep a
+working set W of active bounds with linearly independent rows; step to the minimiser of the
+objective on {C_W p = 0} (a least-squares solve in the null space, well defined for singular H
+because every gradient here lies in range(H)); if the step is blocked, add the blocking bound;
+if the step is zero, drop the bound whose multiplier has the wrong sign, or stop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class ActiveSetResult:
+    """Solution x, final working set (row, side), iterations and whether KKT was reached."""
+
+    x: np.ndarray
+    working_set: list[tuple[int, int]]
+    iterations: int
+    converged: bool
+
+
+def _independent_rows(C: np.ndarray, candidates: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """Greedy subset of candidate rows, in order, that are linearly independent.
+
+    Without pivoting, the QR factorisation of the candidates' transpose has a negligible
+    diagonal entry R_jj exactly when row j depends on the rows before it.
+    """
+    if not candidates:
+        return []
+    rows = C[[i for i, _ in candidates]]
+    r = np.linalg.qr(rows.T, mode="r")
+    k = min(r.shape)
+    diag = np.abs(np.diag(r[:k, :k]))
+    norms = np.sqrt(np.einsum("ij,ij->i", rows, rows))
+    keep = diag > 1e-9 * np.maximum(norms[:k], 1e-300)
+    if len(candidates) <= k and bool(np.all(keep)):
+        return list(candidates)
+    # Some row depends on earlier ones (and perturbs later diagonals): greedy Gram-Schmidt.
+    basis: list[np.ndarray] = []
+    kept: list[tuple[int, int]] = []
+    for i, side in candidates:
+        res = C[i].copy()
+        for q in basis:
+            res -= (q @ res) * q
+        rn = float(np.sqrt(res @ res))
+        if rn > 1e-9 * float(np.sqrt(C[i] @ C[i])) and len(basis) < C.shape[1]:
+            basis.append(res / rn)
+            kept.append((i, side))
+    return kept
+
+
+def solve_active_set(
+    H: np.ndarray,
+    g: np.ndarray,
+    C: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    x0: np.ndarray,
+    working_set: list[tuple[int, int]] | None = None,
+    max_iter: int = 100,
+    tol: float = 1e-10,
+) -> ActiveSetResult:
+    """Solve the QP from the feasible point ``x0``.
+
+    Args:
+        H, g: objective (H symmetric PSD, with g in range(H) or H positive definite).
+        C, lower, upper: constraint rows and bounds (+-inf allowed; lower == upper for equalities).
+        x0: a feasible starting point (feasibility within ``tol`` is assumed, not checked).
+        working_set: rows (index, side) to try first (side +1 upper, -1 lower, 0 equality),
+            typically the previous solve's final working set.
+        max_iter: bound on active-set changes.
+        tol: feasibility/step tolerance (relative to the scale of the bounds).
+    """
+    x = np.array(x0, dtype=float)
+    n = x.size
+    m = C.shape[0]
+    Cx = C @ x
+    is_eq = lower == upper
+    fin_u = np.isfinite(upper)
+    fin_l = np.isfinite(lower)
+    act_tol = 10 * tol * (1.0 + np.abs(np.where(fin_u, upper, 0.0)) + np.abs(np.where(fin_l, lower, 0.0)))
+    # Initial working set: equalities, then hinted rows active at x0, independent of the others.
+    candidates: list[tuple[int, int]] = [(int(i), 0) for i in np.flatnonzero(is_eq)]
+    if working_set:
+        seen = {i for i, _ in candidates}
+        for i, side in working_set:
+            if i < m and side != 0 and i not in seen:
+                bound = upper[i] if side > 0 else lower[i]
+                if abs(Cx[i] - bound) <= act_tol[i]:
+                    candidates.append((i, side))
+                    seen.add(i)
+    W = _independent_rows(C, candidates)
+    in_W = np.zeros(m, dtype=bool)
+    for i, _ in W:
+        in_W[i] = True
+    mu_scale = 1e-10
+    for it in range(max_iter):
+        k = len(W)
+        grad = H @ x + g
+        if k:
+            A = C[[i for i, _ in W]]
+            q, r = np.linalg.qr(A.T, mode="complete")
+            Z = q[:, k:]
+        else:
+            A = None
+            Z = None
+        if Z is None:
+            p = -np.linalg.lstsq(H, grad, rcond=1e-12)[0]
+        elif Z.shape[1]:
+            HZ = H @ Z
+            p = Z @ (-np.linalg.lstsq(Z.T @ HZ, Z.T @ grad, rcond=1e-12)[0])
+        else:
+            p = np.zeros(n)
+        step_scale = 1.0 + np.abs(x).max(initial=0.0)
+        if np.abs(p).max(initial=0.0) <= 1e-12 * step_scale:
+            if not k:
+                return ActiveSetResult(x, W, it, True)
+            # Multipliers from the QR of A^T: grad + A^T mu = 0  ->  R mu = -Q1^T grad.
+            mu = np.linalg.solve(r[:k, :k], -(q[:, :k].T @ grad))
+            mu_tol = mu_scale * (1.0 + np.abs(grad).max(initial=0.0))
+            signed = np.array([side * mu[j] if side else np.inf for j, (_, side) in enumerate(W)])
+            worst = int(np.argmin(signed))
+            if signed[worst] >= -mu_tol:
+                return ActiveSetResult(x, W, it, True)
+            in_W[W[worst][0]] = False
+            del W[worst]
+            continue
+        Cp = C @ p
+        thresh = 1e-14 * (1.0 + np.abs(Cp).max())
+        free = ~in_W
+        up = free & (Cp > thresh) & fin_u
+        lo = free & (Cp < -thresh) & fin_l
+        alpha, block, block_side = 1.0, -1, 0
+        if up.any():
+            idx = np.flatnonzero(up)
+            a = np.maximum((upper[idx] - Cx[idx]) / Cp[idx], 0.0)
+            j = int(np.argmin(a))
+            if a[j] < alpha:
+                alpha, block, block_side = float(a[j]), int(idx[j]), 1
+        if lo.any():
+            idx = np.flatnonzero(lo)
+            a = np.maximum((lower[idx] - Cx[idx]) / Cp[idx], 0.0)
+            j = int(np.argmin(a))
+            if a[j] < alpha:
+                alpha, block, block_side = float(a[j]), int(idx[j]), -1
+        x = x + alpha * p
+        Cx = C @ x
+        if block >= 0:
+            W.append((block, block_side))
+            in_W[block] = True
+    return ActiveSetResult(x, W, max_iter, False)

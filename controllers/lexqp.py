@@ -1,0 +1,529 @@
+"""A small lexicographic QP solver on proxsuite's dense QP.
+
+A lexicographic program (LexP) ranks objectives: level 1 is minimised first, level 2 is then
+minimised without degrading level 1, and so on (the paper's eq. (1), after Hoang & Wieber's
+hierarchical solvers). This module solves such hierarchies over one set of linear constraints:
+
+    variables       z in R^n
+    hard            E z = e                        (always satisfied exactly)
+                    l <= C z <= u                  (relaxed only if infeasible, see below)
+    level i         either  lo_i <= M_i z <= hi_i  ("inequality" level: minimise the squared norm
+                                                    of the violation, i.e. of slack variables)
+                    or      M_i z = b_i            ("equality" task: minimise ||M_i z - b_i||^2)
+
+How each solved level is fixed (so that later levels cannot degrade it):
+
+* **Equality tasks** are fixed exactly by *elimination*: the optimal residual r* = M_i z* - b_i is
+  unique (the objective is strictly convex in r), so every later level keeps M_i z = b_i + r*
+  by moving only in the null space of M_i (restricted to the previous free space). The null
+  spaces depend on the matrices alone and are computed once, at construction. Levels never
+  shrink a feasible set to a point by stacking equality constraints with round-off, which is
+  what makes generic "residual as equality" chains fail on degenerate hierarchies.
+* **Inequality levels** are fixed by *fixed slacks*: the optimal violation vector s* is unique
+  (strictly convex in s), so the set of level-optimal points is exactly
+  {z : lo_i - s* <= M_i z <= hi_i + s*}. Later levels keep these rows with their bounds widened by
+  s* plus a tolerance ``band`` (default 1e-9), which absorbs the solver's round-off without
+  changing the optimum by more than that tolerance.
+* **Hard inequalities** are a level 0 of their own: if the initial point violates them, the
+  least-violating point is found first and the bounds are widened by its violation, so an
+  infeasible hard set still yields the least-violating solution (``status == "infeasible"``)
+  instead of a failure. Feasibility is decided from the computed violation, never from the QP
+  solver's infeasibility flag (which is unreliable on these degenerate families).
+
+Speed: each level owns one proxsuite ``dense.QP`` object, created at its first use and afterwards
+only ``update``-d with new vectors (the matrices depend on the structure alone). Every level is
+warm-started at the current point (y = 0 in its null-space coordinates) with its duals of the
+previous solve. A level is skipped without any QP when it is trivially satisfied: zero violation
+at the current point, no remaining freedom, or (equality tasks) when the minimum-norm
+unconstrained correction is already feasible. Iterations are bounded; every QP result is checked
+here (feasibility of the fixed bands, no degradation of its own objective) and rejected if it
+fails, keeping the previous, feasible point (``status == "inaccurate"``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import proxsuite
+
+from controllers.active_set import solve_active_set
+
+_PQP = proxsuite.proxqp
+_INF = np.inf
+
+
+@dataclass(frozen=True)
+class Level:
+    """One priority level of a lexicographic program.
+
+    Attributes:
+        name: label used in results (e.g. ``"collision"``, ``"v3"``).
+        matrix: (m, n) rows M of the level.
+        kind: ``"inequality"`` (minimise the violation of lo <= M z <= hi) or ``"equality"``
+            (minimise the residual of M z = b).
+    """
+
+    name: str
+    matrix: np.ndarray
+    kind: Literal["inequality", "equality"]
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("inequality", "equality"):
+            raise ValueError(f"Level {self.name!r}: kind must be 'inequality' or 'equality'")
+        m = np.atleast_2d(np.asarray(self.matrix, dtype=float))
+        if not np.all(np.isfinite(m)):
+            raise ValueError(f"Level {self.name!r}: matrix has non-finite entries")
+        object.__setattr__(self, "matrix", m)
+
+
+@dataclass(frozen=True)
+class LexSettings:
+    """Numerical settings of :class:`LexQP`.
+
+    Attributes:
+        backend: QP solver of the levels: ``"active_set"`` (exact primal active set of
+            :mod:`controllers.active_set`, warm-started with each level's previous working set)
+            or ``"proxsuite"`` (proxsuite's dense QP, bounded iterations, results checked).
+        eps_abs: proxsuite's absolute KKT accuracy.
+        max_iter: proxsuite iteration bound per level (a level that runs out is checked and
+            either accepted, if feasible and not worse, or rejected).
+        band: tolerance added to the bounds of fixed inequality levels and hard rows.
+        accept_tol: largest violation of fixed bands accepted from a QP result.
+        skip_tol: a level whose violation/residual at the current point is below this is
+            trivially satisfied and skipped.
+        rank_tol: relative singular-value threshold for null spaces.
+    """
+
+    backend: Literal["active_set", "proxsuite"] = "active_set"
+    eps_abs: float = 1e-10
+    max_iter: int = 200
+    band: float = 1e-9
+    accept_tol: float = 1e-7
+    skip_tol: float = 1e-12
+    rank_tol: float = 1e-10
+
+
+@dataclass
+class LevelResult:
+    """Outcome of one level: its optimal value and how it was obtained."""
+
+    name: str
+    value: float
+    vector: np.ndarray
+    solved_by: Literal["skip", "step", "qp", "rejected"]
+    iterations: int = 0
+
+
+@dataclass
+class LexSolution:
+    """Solution of a lexicographic program.
+
+    Attributes:
+        z: the lexicographic optimum (or the least-violating point).
+        status: ``"optimal"``; ``"infeasible"`` when the hard inequalities could not all be met
+            (z is then least-violating); ``"inaccurate"`` when some level's QP result was
+            rejected (z is still feasible for all fixed levels, only less optimal).
+        hard_violation: violation vector of the hard inequality rows at the solution.
+        levels: per-level results, in order.
+        qp_solves: number of proxsuite solves performed.
+        solve_time: wall time of :meth:`LexQP.solve` (s).
+    """
+
+    z: np.ndarray
+    status: str
+    hard_violation: np.ndarray
+    levels: list[LevelResult] = field(default_factory=list)
+    qp_solves: int = 0
+    solve_time: float = 0.0
+
+    def value(self, name: str) -> float:
+        """Optimal value of the level called ``name``."""
+        for level in self.levels:
+            if level.name == name:
+                return level.value
+        raise KeyError(name)
+
+
+def _null_space(matrix: np.ndarray, rank_tol: float) -> tuple[np.ndarray, int]:
+    """Orthonormal basis of the null space of ``matrix`` and its rank."""
+    n = matrix.shape[1]
+    if matrix.shape[0] == 0 or n == 0:
+        return np.eye(n), 0
+    _, sv, vt = np.linalg.svd(matrix)
+    scale = sv[0] if sv.size and sv[0] > 0 else 1.0
+    rank = int(np.sum(sv > rank_tol * max(scale, 1.0)))
+    return vt[rank:].T.copy(), rank
+
+
+def _violation(values: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Componentwise violation of lower <= values <= upper (>= 0)."""
+    return np.maximum(np.maximum(lower - values, values - upper), 0.0)
+
+
+class _LevelQP:
+    """The proxsuite QP of one level, built once and then only updated with vectors."""
+
+    def __init__(self, H: np.ndarray, C: np.ndarray, settings: LexSettings) -> None:
+        n, m = H.shape[0], C.shape[0]
+        self.qp = _PQP.dense.QP(n, 0, m)
+        s = self.qp.settings
+        s.eps_abs = settings.eps_abs
+        s.eps_rel = 0.0
+        s.max_iter = settings.max_iter
+        s.verbose = False
+        s.initial_guess = _PQP.InitialGuess.WARM_START
+        self.H = H
+        self.C = C
+        self.n, self.m = n, m
+        self._initialised = False
+        self._x0 = np.zeros(n)
+        self._dual = np.zeros(m)
+        self._empty = np.zeros(0)
+
+    def solve(
+        self,
+        g: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        x0: np.ndarray | None = None,
+        hint: list[tuple[int, int]] | None = None,
+    ) -> tuple[np.ndarray, bool, int]:
+        """Solve from the warm start ``x0`` (default 0); returns (x, converged, iterations)."""
+        if not self._initialised:
+            self.qp.init(self.H, g, None, None, self.C, lower, upper)
+            self._initialised = True
+        else:
+            self.qp.update(g=g, l=lower, u=upper, update_preconditioner=False)
+        self.qp.solve(self._x0 if x0 is None else x0, self._empty, self._dual)
+        res = self.qp.results
+        converged = res.info.status == _PQP.QPSolverOutput.PROXQP_SOLVED
+        x = np.array(res.x)
+        if converged and np.all(np.isfinite(res.z)):
+            self._dual = np.array(res.z)
+        else:
+            self._dual = np.zeros(self.m)
+        return x, converged, int(res.info.iter)
+
+
+class _ActiveSetLevelQP:
+    """A level's QP solved by the exact active-set method, warm-started with its working set."""
+
+    def __init__(self, H: np.ndarray, C: np.ndarray, settings: LexSettings) -> None:
+        self.H, self.C = H, C
+        self.n, self.m = H.shape[0], C.shape[0]
+        self.max_iter = max(settings.max_iter, 4 * (self.n + self.m))
+        self.working_set: list[tuple[int, int]] = []
+
+    def solve(
+        self,
+        g: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        x0: np.ndarray | None = None,
+        hint: list[tuple[int, int]] | None = None,
+    ) -> tuple[np.ndarray, bool, int]:
+        """Solve from the feasible ``x0`` (default 0); returns (x, converged, iterations).
+
+        The working set starts from ``hint`` (the previous level's, when it has the same rows)
+        and this level's own final working set of the previous solve.
+        """
+        start = np.zeros(self.n) if x0 is None else x0
+        ws = self.working_set if not hint else hint + self.working_set
+        res = solve_active_set(self.H, g, self.C, lower, upper, start, ws, max_iter=self.max_iter)
+        self.working_set = res.working_set
+        return res.x, res.converged, res.iterations
+
+
+class LexQP:
+    """Lexicographic QP over one set of linear constraints (see the module docstring).
+
+    Args:
+        n: number of variables.
+        eq_matrix: (p, n) hard equality rows E, or None.
+        ineq_matrix: (m, n) hard inequality rows C, or None.
+        levels: the priority levels, highest first.
+        settings: numerical settings.
+
+    The matrices are fixed at construction; :meth:`solve` takes only vectors.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        eq_matrix: np.ndarray | None = None,
+        ineq_matrix: np.ndarray | None = None,
+        levels: Sequence[Level] = (),
+        settings: LexSettings | None = None,
+    ) -> None:
+        if n <= 0:
+            raise ValueError(f"n must be positive, got {n}")
+        self.n = n
+        self.settings = settings or LexSettings()
+        self.E = (
+            np.zeros((0, n)) if eq_matrix is None else np.atleast_2d(np.asarray(eq_matrix, float))
+        )
+        self.C = (
+            np.zeros((0, n))
+            if ineq_matrix is None
+            else np.atleast_2d(np.asarray(ineq_matrix, float))
+        )
+        for name, mat in (("eq_matrix", self.E), ("ineq_matrix", self.C)):
+            if mat.shape[1] != n:
+                raise ValueError(f"{name} must have {n} columns, has {mat.shape[1]}")
+        self.levels = tuple(levels)
+        for level in self.levels:
+            if level.matrix.shape[1] != n:
+                raise ValueError(f"Level {level.name!r} must have {n} columns")
+        tol = self.settings.rank_tol
+        # Hard equalities: particular solution via pseudo-inverse, free space Z0.
+        self._E_pinv = np.linalg.pinv(self.E) if self.E.shape[0] else np.zeros((n, 0))
+        Z, _ = _null_space(self.E, tol)
+        # Free space entering each level, and the fixed inequality rows each level must keep.
+        self._Z: list[np.ndarray] = []
+        self._step_pinv: list[np.ndarray | None] = []
+        self._fixed_rows: list[np.ndarray] = []  # stacked [C; M_j (ineq j < i)]
+        self._Z_hard = Z
+        fixed = self.C
+        for level in self.levels:
+            self._Z.append(Z)
+            self._fixed_rows.append(fixed)
+            if level.kind == "equality":
+                MZ = level.matrix @ Z
+                self._step_pinv.append(np.linalg.pinv(MZ, rcond=tol) if MZ.size else None)
+                N, rank = _null_space(MZ, tol)
+                Z = Z @ N
+            else:
+                self._step_pinv.append(None)
+                fixed = np.vstack([fixed, level.matrix])
+        if self.settings.backend not in ("active_set", "proxsuite"):
+            raise ValueError(f"unknown backend {self.settings.backend!r}")
+        self._qps: dict[int, _LevelQP | _ActiveSetLevelQP] = {}
+
+    # ------------------------------------------------------------------ helpers
+    def _qp(self, key: int, H_builder, C_builder) -> _LevelQP | _ActiveSetLevelQP:
+        qp = self._qps.get(key)
+        if qp is None:
+            cls = _LevelQP if self.settings.backend == "proxsuite" else _ActiveSetLevelQP
+            qp = cls(H_builder(), C_builder(), self.settings)
+            self._qps[key] = qp
+        return qp
+
+    def _ineq_qp(self, key: int, Z: np.ndarray, fixed: np.ndarray, M: np.ndarray) -> _LevelQP:
+        d, m = Z.shape[1], M.shape[0]
+
+        def H() -> np.ndarray:
+            h = np.zeros((d + m, d + m))
+            h[d:, d:] = 2.0 * np.eye(m)
+            return h
+
+        def C() -> np.ndarray:
+            MZ = M @ Z
+            eye = np.eye(m)
+            top = np.hstack([fixed @ Z, np.zeros((fixed.shape[0], m))])
+            return np.vstack(
+                [
+                    top,
+                    np.hstack([MZ, -eye]),  # M z - s <= hi
+                    np.hstack([MZ, eye]),  # M z + s >= lo
+                    np.hstack([np.zeros((m, d)), eye]),  # s >= 0
+                ]
+            )
+
+        return self._qp(key, H, C)
+
+    def _eq_qp(self, key: int, Z: np.ndarray, fixed: np.ndarray, M: np.ndarray) -> _LevelQP:
+        return self._qp(key, lambda: 2.0 * (M @ Z).T @ (M @ Z), lambda: fixed @ Z)
+
+    # ------------------------------------------------------------------ solve
+    def solve(
+        self,
+        eq_rhs: np.ndarray | None = None,
+        ineq_lower: np.ndarray | None = None,
+        ineq_upper: np.ndarray | None = None,
+        level_data: Sequence[tuple[np.ndarray, np.ndarray] | np.ndarray] = (),
+        initial_guess: np.ndarray | None = None,
+    ) -> LexSolution:
+        """Solve the hierarchy for the given vectors.
+
+        Args:
+            eq_rhs: e of E z = e.
+            ineq_lower, ineq_upper: l, u of l <= C z <= u (may hold +-inf).
+            level_data: per level, ``(lo, hi)`` for an inequality level or ``b`` for an
+                equality task.
+            initial_guess: a starting point (projected onto E z = e); a feasible guess lets
+                the hard level be skipped.
+        """
+        t0 = time.perf_counter()
+        st = self.settings
+        if len(level_data) != len(self.levels):
+            raise ValueError(f"expected data for {len(self.levels)} levels, got {len(level_data)}")
+        e = np.zeros(0) if eq_rhs is None else np.asarray(eq_rhs, float)
+        mC = self.C.shape[0]
+        lo_h = np.full(mC, -_INF) if ineq_lower is None else np.asarray(ineq_lower, float)
+        hi_h = np.full(mC, _INF) if ineq_upper is None else np.asarray(ineq_upper, float)
+        for name, vec in (("eq_rhs", e), ("ineq_lower", lo_h), ("ineq_upper", hi_h)):
+            if np.any(np.isnan(vec)):
+                raise ValueError(f"{name} contains NaN")
+        # Particular point on E z = e, moved towards the initial guess within the free space.
+        z = self._E_pinv @ e if e.size else np.zeros(self.n)
+        if self.E.shape[0] and np.max(np.abs(self.E @ z - e), initial=0.0) > 1e-8 * (
+            1 + np.max(np.abs(e))
+        ):
+            raise ValueError("hard equality constraints are inconsistent")
+        if initial_guess is not None:
+            guess = np.asarray(initial_guess, float)
+            if guess.shape != (self.n,) or not np.all(np.isfinite(guess)):
+                raise ValueError(f"initial_guess must be a finite vector of length {self.n}")
+            Zh = self._Z_hard
+            z = z + Zh @ (Zh.T @ (guess - z))
+        status = "optimal"
+        qp_solves = 0
+        results: list[LevelResult] = []
+
+        # ---- level 0: hard inequalities (least violation if infeasible)
+        band = st.band
+        if mC:
+            viol = _violation(self.C @ z, lo_h, hi_h)
+            if np.max(viol) > st.skip_tol:
+                qp = self._ineq_qp(-1, self._Z_hard, np.zeros((0, self.n)), self.C)
+                z, viol, _, ok, _ = self._solve_ineq(
+                    qp,
+                    z,
+                    self._Z_hard,
+                    np.zeros((0, self.n)),
+                    np.zeros(0),
+                    np.zeros(0),
+                    self.C,
+                    lo_h,
+                    hi_h,
+                )
+                qp_solves += 1
+                if not ok:
+                    status = "inaccurate"
+            if np.max(viol, initial=0.0) > st.accept_tol:
+                status = "infeasible"
+            fixed_lo = [lo_h - viol - band]
+            fixed_hi = [hi_h + viol + band]
+            hard_violation = viol
+        else:
+            fixed_lo, fixed_hi, hard_violation = [np.zeros(0)], [np.zeros(0)], np.zeros(0)
+
+        # ---- the levels
+        hint: list[tuple[int, int]] | None = None  # working set of the last equality-level QP
+        hint_rows: np.ndarray | None = None  # ... and the rows it refers to
+        for i, (level, data) in enumerate(zip(self.levels, level_data, strict=True)):
+            Z = self._Z[i]
+            d = Z.shape[1]
+            fixed = self._fixed_rows[i]
+            flo = np.concatenate(fixed_lo)
+            fhi = np.concatenate(fixed_hi)
+            M = level.matrix
+            if level.kind == "inequality":
+                lo, hi = (np.asarray(v, float) for v in data)
+                viol = _violation(M @ z, lo, hi)
+                how: str = "skip"
+                iters = 0
+                if np.max(viol, initial=0.0) > st.skip_tol and d > 0:
+                    qp = self._ineq_qp(i, Z, fixed, M)
+                    z, viol, iters, ok, accepted = self._solve_ineq(
+                        qp, z, Z, fixed, flo, fhi, M, lo, hi
+                    )
+                    qp_solves += 1
+                    how = "qp" if accepted else "rejected"
+                    if not ok and status == "optimal":
+                        status = "inaccurate"
+                fixed_lo.append(lo - viol - band)
+                fixed_hi.append(hi + viol + band)
+                results.append(LevelResult(level.name, float(viol @ viol), viol, how, iters))
+            else:
+                b = np.asarray(data, float)
+                r = M @ z - b
+                how = "skip"
+                iters = 0
+                if np.max(np.abs(r), initial=0.0) > st.skip_tol and d > 0:
+                    pinv = self._step_pinv[i]
+                    step = -(Z @ (pinv @ r))
+                    z_try = z + step
+                    r_try = M @ z_try - b
+                    if (
+                        np.max(_violation(fixed @ z_try, flo, fhi), initial=0.0) <= st.band
+                        and r_try @ r_try <= r @ r
+                    ):
+                        z, r, how = z_try, r_try, "step"
+                    else:
+                        qp = self._eq_qp(i, Z, fixed, M)
+                        MZ = M @ Z
+                        g = 2.0 * MZ.T @ r
+                        Rz = fixed @ z
+                        y, ok, iters = qp.solve(
+                            g, flo - Rz, fhi - Rz, hint=hint if hint_rows is fixed else None
+                        )
+                        hint, hint_rows = getattr(qp, "working_set", None), fixed
+                        qp_solves += 1
+                        z_new = z + Z @ y
+                        r_new = M @ z_new - b
+                        feasible = (
+                            np.max(_violation(fixed @ z_new, flo, fhi), initial=0.0)
+                            <= st.accept_tol
+                        )
+                        if (
+                            feasible
+                            and np.all(np.isfinite(z_new))
+                            and r_new @ r_new <= r @ r + 1e-12
+                        ):
+                            z, r, how = z_new, r_new, "qp"
+                        else:
+                            how = "rejected"
+                        if not (ok and feasible) and status == "optimal":
+                            status = "inaccurate"
+                results.append(LevelResult(level.name, float(r @ r), r, how, iters))
+
+        if mC:
+            hard_violation = _violation(self.C @ z, lo_h, hi_h)
+        return LexSolution(
+            z=z,
+            status=status,
+            hard_violation=hard_violation,
+            levels=results,
+            qp_solves=qp_solves,
+            solve_time=time.perf_counter() - t0,
+        )
+
+    def _solve_ineq(
+        self,
+        qp: _LevelQP,
+        z: np.ndarray,
+        Z: np.ndarray,
+        fixed: np.ndarray,
+        flo: np.ndarray,
+        fhi: np.ndarray,
+        M: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, int, bool, bool]:
+        """One inequality level: minimise ||s||^2, lo - s <= M z <= hi + s, within the bands.
+
+        Returns (z, violation at z, iterations, converged-and-feasible, accepted).
+        """
+        st = self.settings
+        d, m = Z.shape[1], M.shape[0]
+        Rz = fixed @ z
+        Mz = M @ z
+        viol0 = _violation(Mz, lo, hi)
+        lower = np.concatenate([flo - Rz, np.full(m, -_INF), lo - Mz, np.zeros(m)])
+        upper = np.concatenate([fhi - Rz, hi - Mz, np.full(m, _INF), np.full(m, _INF)])
+        x0 = np.concatenate([np.zeros(d), viol0])
+        x, ok, iters = qp.solve(np.zeros(d + m), lower, upper, x0)
+        z_new = z + Z @ x[:d]
+        viol_new = _violation(M @ z_new, lo, hi)
+        feasible = (
+            np.all(np.isfinite(z_new))
+            and np.max(_violation(fixed @ z_new, flo, fhi), initial=0.0) <= st.accept_tol
+        )
+        if feasible and viol_new @ viol_new <= viol0 @ viol0 + 1e-12:
+            return z_new, viol_new, iters, ok, True
+        return z, viol0, iters, False, False

@@ -1,0 +1,421 @@
+"""The paper's lexicographic MPC of the bus: LexP (3)-(7), (8) and (10).
+
+Each policy is a hierarchy of :class:`controllers.lexqp.LexQP` levels over the accelerations
+u = (a_1, ..., a_{K-1}) of the acceleration parameterisation (15)/(16) (:mod:`controllers.motion`):
+
+=============== ================================================ ==============================
+policy          hard constraints (besides (5), (6))              levels, highest first
+=============== ================================================ ==============================
+``comfort``     |a_k| <= a_c (4), x_k <= x_obs (7)               v_1 .. v_N  (3)
+``at_all_cost`` x_k <= x_obs (9)                                 sum s^2, v_1 .. v_N  (8)
+``strict``      |a_k| <= a_max                                   sum w^2, sum s^2, v_1 .. v_N (10)
+``by_kind``     ``at_all_cost`` for people, ``strict`` for objects (Sec. IV leaves both to the
+                operator)
+=============== ================================================ ==============================
+
+Each speed level (v_k - v_des)^2 is its own level, as the paper writes it, not a weighted sum.
+Hard constraints everywhere: 0 <= v_{k/2} <= v_max for k = 1..2K-1 (5), v_K = 0 (6), a_K = 0 (6,
+eliminated). When a hard set is infeasible (an obstacle closer than any admissible stop, an
+initial deceleration the bound cannot absorb), the solver returns the least-violating plan and
+the plan's status says ``"infeasible"``; :meth:`LexMPC.plan` never raises on a finite state.
+
+Obstacles: a static obstacle and a stop line (red light, bus stop) bound every x_k by their
+distance; a lead vehicle bounds x_k by its predicted rear position under a *worst-case braking
+assumption*: from now on it brakes at ``lead_brake_decel`` (default 6.0 m/s^2, a hard emergency
+stop of a car) until it stands still, so that no braking of the lead vehicle can surprise the
+plan. ``gap`` metres are kept to a lead vehicle in addition.
+
+Closed loop (:meth:`LexMPC.predict`): re-planning every control period dt with a fresh 1 s grid
+would turn the plan's linear ramps into a first-order lag (applying (a_1 - a_0)/T for dt and
+re-planning). Instead the grid stays aligned to absolute time: the first interval is the time
+left to the next grid point (``controllers.motion.interval_grid``), the executed jerk makes the
+acceleration follow the plan's piecewise-linear profile exactly, and the previous plan, shifted
+by dt, remains representable, so feasibility is never lost by re-planning (recursive
+feasibility of the terminal constraint (6), Sec. II).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bus_env.params import BusParams
+from controllers.lexqp import Level, LexQP, LexSettings, LexSolution
+from controllers.motion import AffineMotion, interval_grid
+from controllers.plan import Plan
+
+POLICIES = ("strict", "at_all_cost", "comfort", "by_kind")
+
+
+@dataclass(frozen=True)
+class LeadVehicle:
+    """A vehicle ahead: distance from the bus front to its rear (m), speed (m/s), accel (m/s^2)."""
+
+    distance: float
+    speed: float
+    accel: float = 0.0
+
+
+def lead_vehicle_bound(
+    lead: LeadVehicle, times: np.ndarray, brake_decel: float, gap: float
+) -> np.ndarray:
+    """Worst-case rear position of a lead vehicle at ``times`` minus ``gap`` (m).
+
+    The lead vehicle is assumed to brake at ``brake_decel`` from t = 0 until it stops and then
+    stay: x_L(t) = d + v t - b t^2 / 2 for t <= v / b, d + v^2 / (2 b) afterwards.
+    """
+    v = max(lead.speed, 0.0)
+    t_stop = v / brake_decel
+    t = np.minimum(times, t_stop)
+    return lead.distance + v * t - 0.5 * brake_decel * t * t - gap
+
+
+class _Formulation:
+    """One policy's LexQP on one interval grid (matrices built once, then reused)."""
+
+    def __init__(
+        self,
+        policy: str,
+        intervals: np.ndarray,
+        params: BusParams,
+        accel_bounds: tuple[float, float] | None,
+        max_jerk: float | None,
+        settings: LexSettings,
+    ) -> None:
+        self.policy = policy
+        self.params = params
+        self.motion = m = AffineMotion.build(intervals)
+        K = m.K
+        self.K = K
+        n = K - 1
+        self.n = n
+        X, Xv, Xa = m.position
+        V, Vv, Va = m.speed
+        Vm, Vmv, Vma = m.mid_speed
+        Aq, _, Aa = m.accel
+        # Hard equality v_K = 0 (6).
+        self.eq_row = V[K : K + 1]
+        self.eq_const = (Vv[K], Va[K])
+        # Hard inequalities: speed bounds (5) at the 2K-1 half-points, then policy rows.
+        rows = [V[1:K], Vm]
+        self.speed_const_v = np.concatenate([Vv[1:K], Vmv])
+        self.speed_const_a = np.concatenate([Va[1:K], Vma])
+        n_speed = 2 * K - 1
+        parts = [("speed", n_speed)]
+        self.hard_accel = policy in ("strict", "comfort") or accel_bounds is not None
+        if self.hard_accel:
+            rows.append(Aq[1:K])
+            parts.append(("accel", n))
+        self.jerk_rows = max_jerk is not None
+        if self.jerk_rows:
+            D = Aq[1:] - Aq[:-1]  # a_{k+1} - a_k, k = 0..K-1
+            rows.append(D)
+            parts.append(("jerk", K))
+            self.jerk_const_a = Aa[1:] - Aa[:-1]
+        self.hard_obstacle = policy in ("comfort", "at_all_cost")
+        if self.hard_obstacle:
+            rows.append(X[1:])
+            parts.append(("obstacle", K))
+        C = np.vstack(rows)
+        self.parts = parts
+        # Bounds that do not depend on the state.
+        a_c, a_max = params.comfort_accel, params.safety_accel
+        lo_a, hi_a = -math.inf, math.inf
+        if policy == "strict":
+            lo_a, hi_a = -a_max, a_max
+        elif policy == "comfort":
+            lo_a, hi_a = -a_c, a_c
+        if accel_bounds is not None:
+            lo_a, hi_a = max(lo_a, accel_bounds[0]), min(hi_a, accel_bounds[1])
+        self.accel_lo, self.accel_hi = lo_a, hi_a
+        self.max_jerk = max_jerk
+        self.X_const = (Xv[1:], Xa[1:])
+        self.V_const = (Vv[1:], Va[1:])
+        levels: list[Level] = []
+        if policy == "strict":
+            levels.append(Level("collision", X[1:], "inequality"))
+        if policy in ("strict", "at_all_cost"):
+            levels.append(Level("comfort", Aq[1:K], "inequality"))
+        for k in range(1, K + 1):
+            levels.append(Level(f"v{k}", V[k : k + 1], "equality"))
+        self.levels = levels
+        self.solver = LexQP(
+            n, eq_matrix=self.eq_row, ineq_matrix=C, levels=levels, settings=settings
+        )
+
+    def solve(
+        self, v0: float, a0: float, vdes: float, x_obs: np.ndarray, guess: np.ndarray | None
+    ) -> LexSolution:
+        p = self.params
+        K, n = self.K, self.n
+        e = np.array([-(self.eq_const[0] * v0 + self.eq_const[1] * a0)])
+        sc = self.speed_const_v * v0 + self.speed_const_a * a0
+        lo = [-sc]
+        hi = [p.max_speed - sc]
+        if self.hard_accel:
+            lo.append(np.full(n, self.accel_lo))
+            hi.append(np.full(n, self.accel_hi))
+        if self.jerk_rows:
+            jh = self.max_jerk * self.motion.intervals
+            jc = self.jerk_const_a * a0
+            lo.append(-jh - jc)
+            hi.append(jh - jc)
+        xc = self.X_const[0] * v0 + self.X_const[1] * a0
+        if self.hard_obstacle:
+            lo.append(np.full(K, -math.inf))
+            hi.append(x_obs - xc)
+        data: list[Any] = []
+        for level in self.levels:
+            if level.name == "collision":
+                data.append((np.full(K, -math.inf), x_obs - xc))
+            elif level.name == "comfort":
+                data.append((np.full(n, -p.comfort_accel), np.full(n, p.comfort_accel)))
+            else:
+                k = int(level.name[1:])
+                data.append(
+                    np.array([vdes - (self.V_const[0][k - 1] * v0 + self.V_const[1][k - 1] * a0)])
+                )
+        return self.solver.solve(e, np.concatenate(lo), np.concatenate(hi), data, guess)
+
+    def to_plan(
+        self, sol: LexSolution, v0: float, a0: float, x_obs: np.ndarray, policy: str, t0: float
+    ) -> Plan:
+        m = self.motion
+        u = sol.z
+        accel = AffineMotion.evaluate(m.accel, u, v0, a0)
+        speed = AffineMotion.evaluate(m.speed, u, v0, a0)
+        pos = AffineMotion.evaluate(m.position, u, v0, a0)
+        mid = AffineMotion.evaluate(m.mid_speed, u, v0, a0)
+        comfort = np.maximum(np.abs(accel[1:-1]) - self.params.comfort_accel, 0.0)
+        collision = np.maximum(pos[1:] - x_obs, 0.0)
+        return Plan(
+            times=m.times.copy(),
+            accel=accel,
+            speed=speed,
+            position=pos,
+            mid_speed=mid,
+            comfort_slack=comfort,
+            collision_slack=collision,
+            obstacle=x_obs.copy(),
+            status=sol.status,
+            solve_time=time.perf_counter() - t0,
+            policy=policy,
+            levels={lv.name: lv.value for lv in sol.levels},
+        )
+
+
+def _finite(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+class LexMPC:
+    """The paper's lexicographic MPC (Secs. II-IV), as a planner and as a policy.
+
+    Args:
+        policy: ``"strict"`` (10), ``"at_all_cost"`` (8), ``"comfort"`` (3)-(7) or ``"by_kind"``
+            (``at_all_cost`` when the obstacle is a person, else ``strict``).
+        params: the bus constants.
+        env: an env to drive (:meth:`predict` reads from it the observation fields, the control
+            period, the action scaling and the physical limits). Not needed for :meth:`plan`.
+        lead_brake_decel: worst-case braking of a lead vehicle (m/s^2).
+        gap: distance kept to a lead vehicle (m).
+        stop_margin: distance kept to static obstacles and stop lines in closed loop (m).
+        settings: numerical settings of the lexicographic solver.
+    """
+
+    def __init__(
+        self,
+        policy: str = "strict",
+        params: BusParams | None = None,
+        env: Any = None,
+        *,
+        lead_brake_decel: float = 6.0,
+        gap: float = 2.0,
+        stop_margin: float = 0.0,
+        settings: LexSettings | None = None,
+    ) -> None:
+        if policy not in POLICIES:
+            raise ValueError(f"unknown policy {policy!r}; choose from {POLICIES}")
+        self.policy = policy
+        self.params = params or BusParams()
+        self.lead_brake_decel = _finite("lead_brake_decel", lead_brake_decel)
+        if self.lead_brake_decel <= 0:
+            raise ValueError("lead_brake_decel must be > 0")
+        self.gap = _finite("gap", gap)
+        self.stop_margin = _finite("stop_margin", stop_margin)
+        self.settings = settings or LexSettings()
+        self._formulations: dict[tuple, _Formulation] = {}
+        self._accel_bounds: tuple[float, float] | None = None
+        self._max_jerk: float | None = None
+        self.env = None
+        self._last_plan: Plan | None = None
+        self._last_time: float | None = None
+        if env is not None:
+            self._bind(env)
+
+    # ------------------------------------------------------------------ planning
+    def _formulation(self, policy: str, intervals: np.ndarray) -> _Formulation:
+        key = (policy, tuple(np.round(intervals, 9)), self._accel_bounds, self._max_jerk)
+        f = self._formulations.get(key)
+        if f is None:
+            f = _Formulation(
+                policy, intervals, self.params, self._accel_bounds, self._max_jerk, self.settings
+            )
+            self._formulations[key] = f
+        return f
+
+    def obstacle_bounds(
+        self,
+        times: np.ndarray,
+        obstacle: float | None = None,
+        stop_line: float | None = None,
+        lead: LeadVehicle | None = None,
+    ) -> np.ndarray:
+        """Per-boundary bound x_obs,k on the bus front position at times t_1..t_K (m)."""
+        bound = np.full(len(times) - 1, math.inf)
+        for name, value in (("obstacle", obstacle), ("stop_line", stop_line)):
+            if value is not None:
+                bound = np.minimum(bound, _finite(name, value))
+        if lead is not None:
+            for name in ("distance", "speed", "accel"):
+                _finite(f"lead.{name}", getattr(lead, name))
+            bound = np.minimum(
+                bound, lead_vehicle_bound(lead, times[1:], self.lead_brake_decel, self.gap)
+            )
+        return bound
+
+    def plan(
+        self,
+        speed: float,
+        accel: float,
+        desired_speed: float,
+        obstacle: float | None = None,
+        *,
+        stop_line: float | None = None,
+        lead: LeadVehicle | None = None,
+        obstacle_is_person: bool = False,
+        first_interval: float | None = None,
+        initial_guess: np.ndarray | None = None,
+    ) -> Plan:
+        """Solve the policy's LexP from the current state.
+
+        Args:
+            speed: v_0 (m/s); accel: a_0 (m/s^2); desired_speed: v_des (m/s).
+            obstacle: distance (m) from the bus front to a static obstacle ahead, or None.
+            stop_line: distance (m) to a stop line (red light, bus stop), or None.
+            lead: a lead vehicle, constrained under the worst-case braking assumption.
+            obstacle_is_person: for ``by_kind``: treat the obstacle as a person.
+            first_interval: time to the next grid point (s) in (0, T]; None for the paper's grid.
+            initial_guess: accelerations a_1..a_{K-1} to warm-start from.
+        """
+        t0 = time.perf_counter()
+        v0 = _finite("speed", speed)
+        a0 = _finite("accel", accel)
+        vdes = _finite("desired_speed", desired_speed)
+        policy = self.policy
+        if policy == "by_kind":
+            policy = "at_all_cost" if obstacle_is_person else "strict"
+        intervals = interval_grid(self.params.T, self.params.N, first_interval)
+        f = self._formulation(policy, intervals)
+        x_obs = self.obstacle_bounds(f.motion.times, obstacle, stop_line, lead)
+        if initial_guess is not None and len(initial_guess) != f.n:
+            initial_guess = None
+        sol = f.solve(v0, a0, vdes, x_obs, initial_guess)
+        return f.to_plan(sol, v0, a0, x_obs, policy, t0)
+
+    # ------------------------------------------------------------------ policy
+    def _bind(self, env: Any) -> None:
+        base = env.unwrapped
+        fields = tuple(base.observation_fields)
+        self.env = env
+        self._index = {name: i for i, name in enumerate(fields)}
+        cfg = base.config
+        self.dt = float(cfg["dt"])
+        self.action_scale = float(cfg["max_jerk"])
+        limits = getattr(base, "vehicle_limits", None)
+        if limits is not None:
+            self._accel_bounds = (-float(limits.max_brake_decel), float(limits.max_traction_accel))
+            self._max_jerk = float(limits.max_jerk)
+        else:
+            self._max_jerk = self.action_scale
+
+    def _field(self, obs: np.ndarray, name: str, default: float = 0.0) -> float:
+        i = self._index.get(name)
+        return default if i is None else float(obs[i])
+
+    def plan_from_observation(self, obs: np.ndarray) -> Plan:
+        """Plan from one env observation (fields by name)."""
+        f = self._field
+        t = f(obs, "time")
+        T = self.params.T
+        phase = t - math.floor(t / T + 1e-9) * T
+        first = T - phase
+        if first <= 1e-6 * T:
+            first = T
+        obstacle = stop = None
+        lead = None
+        is_person = False
+        if f(obs, "obstacle_present") > 0.5:
+            d = f(obs, "obstacle_distance")
+            if f(obs, "obstacle_is_vehicle") > 0.5:
+                lead = LeadVehicle(d, f(obs, "obstacle_speed"), f(obs, "obstacle_accel"))
+            else:
+                obstacle = d - self.stop_margin
+                is_person = f(obs, "obstacle_is_person") > 0.5
+        if f(obs, "stop_present") > 0.5:
+            stop = f(obs, "stop_distance") - self.stop_margin
+        guess = None
+        intervals = interval_grid(T, self.params.N, first)
+        if self._last_plan is not None and self._last_time is not None:
+            times = np.cumsum(intervals)[:-1] + (t - self._last_time)
+            guess = self._last_plan.shifted_guess(times)
+        plan = self.plan(
+            f(obs, "speed"),
+            f(obs, "accel"),
+            f(obs, "desired_speed"),
+            obstacle,
+            stop_line=stop,
+            lead=lead,
+            obstacle_is_person=is_person,
+            first_interval=first,
+            initial_guess=guess,
+        )
+        self._last_plan, self._last_time = plan, t
+        return plan
+
+    def action_from_plan(self, plan: Plan) -> np.ndarray:
+        """Normalised jerk that makes the acceleration follow the plan over one period."""
+        jerk = (float(plan.accel_at(self.dt)) - plan.accel[0]) / self.dt
+        return np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)], dtype=np.float32)
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: Sequence[bool] | np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """stable-baselines3's policy signature: observation(s) -> normalised jerk action(s)."""
+        if self.env is None:
+            raise ValueError("LexMPC.predict needs an env: LexMPC(policy, env=env)")
+        obs = np.asarray(observation, dtype=float)
+        if episode_start is not None and np.any(episode_start):
+            self.reset()
+        if obs.ndim == 2:
+            if obs.shape[0] != 1:
+                raise ValueError("LexMPC.predict handles one env at a time (batch of 1)")
+            return self.action_from_plan(self.plan_from_observation(obs[0]))[None, :], state
+        return self.action_from_plan(self.plan_from_observation(obs)), state
+
+    def reset(self) -> None:
+        """Forget the previous plan (call at episode start)."""
+        self._last_plan = None
+        self._last_time = None

@@ -1,0 +1,60 @@
+"""The :class:`Plan` an MPC returns: a piecewise-linear acceleration profile and its motion."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Plan:
+    """An MPC plan over the horizon, relative to the current state (x_0 = 0).
+
+    Attributes:
+        times: interval boundaries t_0 = 0 .. t_K (s).
+        accel: a_0 .. a_K (m/s^2); the acceleration is linear between boundaries (constant jerk).
+        speed: v_0 .. v_K (m/s).
+        position: x_0 = 0 .. x_K (m), of the bus front.
+        mid_speed: v_{1/2} .. v_{K-1/2} (m/s), the speeds constrained by (5).
+        comfort_slack: s_1 .. s_{K-1} = max(0, |a_k| - a_c) (m/s^2).
+        collision_slack: w_1 .. w_K = max(0, x_k - x_obs,k) (m); all zero when the plan avoids
+            every obstacle.
+        obstacle: the bound x_obs,k on x_1 .. x_K used by the plan (m; inf where none).
+        status: ``"optimal"``, ``"infeasible"`` (hard constraints relaxed: least-violating plan),
+            ``"inaccurate"`` (a level's QP failed its check and was skipped) or ``"fallback"``.
+        solve_time: wall time of the solve (s).
+        policy: the formulation that produced the plan.
+        levels: optimal value of each lexicographic level, by name.
+    """
+
+    times: np.ndarray
+    accel: np.ndarray
+    speed: np.ndarray
+    position: np.ndarray
+    mid_speed: np.ndarray
+    comfort_slack: np.ndarray
+    collision_slack: np.ndarray
+    obstacle: np.ndarray
+    status: str
+    solve_time: float
+    policy: str
+    levels: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def jerk(self) -> np.ndarray:
+        """Constant jerk on each interval (m/s^3)."""
+        return np.diff(self.accel) / np.diff(self.times)
+
+    @property
+    def collision_free(self) -> bool:
+        """True when the plan respects every obstacle bound (w = 0 up to round-off)."""
+        return bool(np.all(self.collision_slack <= 1e-6))
+
+    def accel_at(self, t: float | np.ndarray) -> np.ndarray:
+        """Planned acceleration at time(s) t (s), 0 beyond the horizon."""
+        return np.interp(t, self.times, self.accel, right=0.0)
+
+    def shifted_guess(self, times: np.ndarray) -> np.ndarray:
+        """The plan's accelerations at other boundary times (for warm starts)."""
+        return np.interp(times, self.times, self.accel, right=0.0)
