@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import lapack
 
 
 @dataclass
@@ -37,6 +38,38 @@ class ActiveSetResult:
     working_set: list[tuple[int, int]]
     iterations: int
     converged: bool
+
+
+def _qr_complete(AT: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Full Q (n x n) and the k x k triangle R of A^T = Q [R; 0], by LAPACK directly.
+
+    numpy.linalg costs ~35 us per call on such tiny matrices (wrapper overhead); the raw
+    LAPACK routines cost ~5 us.
+    """
+    n, k = AT.shape
+    qr, tau, _, _ = lapack.dgeqrf(AT)
+    full = np.zeros((n, n), order="F")
+    full[:, :k] = qr
+    q, _, _ = lapack.dorgqr(full, tau)
+    return q, np.triu(qr[:k, :k])
+
+
+def _psd_solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A solution of M x = b for symmetric PSD M with b in range(M) (pivoted Cholesky).
+
+    Directions in the null space of M get 0: for the least-squares objectives of the
+    hierarchy every gradient lies in range(M), so any solution is a minimiser.
+    """
+    c, piv, rank, _ = lapack.dpstrf(M, tol=1e-13 * (1.0 + abs(M).max()), lower=0)
+    if rank == 0:
+        return np.zeros_like(b)
+    perm = piv[:rank] - 1
+    U = c[:rank, :rank]
+    y = lapack.dtrtrs(U, b[perm], lower=0, trans=1)[0]
+    y = lapack.dtrtrs(U, y, lower=0, trans=0)[0]
+    x = np.zeros_like(b)
+    x[perm] = y
+    return x
 
 
 def _independent_rows(C: np.ndarray, candidates: list[tuple[int, int]]) -> list[tuple[int, int]]:
@@ -118,29 +151,27 @@ def solve_active_set(
         k = len(W)
         grad = H @ x + g
         if k:
-            A = C[[i for i, _ in W]]
-            q, r = np.linalg.qr(A.T, mode="complete")
+            q, r = _qr_complete(C[[i for i, _ in W]].T)
             Z = q[:, k:]
+            if Z.shape[1]:
+                p = Z @ _psd_solve(Z.T @ H @ Z, -(Z.T @ grad))
+            else:
+                p = np.zeros(n)
         else:
-            A = None
-            Z = None
-        if Z is None:
-            p = -np.linalg.lstsq(H, grad, rcond=1e-12)[0]
-        elif Z.shape[1]:
-            HZ = H @ Z
-            p = Z @ (-np.linalg.lstsq(Z.T @ HZ, Z.T @ grad, rcond=1e-12)[0])
-        else:
-            p = np.zeros(n)
+            q = r = None
+            p = _psd_solve(H, -grad)
         step_scale = 1.0 + np.abs(x).max(initial=0.0)
         if np.abs(p).max(initial=0.0) <= 1e-12 * step_scale:
             if not k:
                 return ActiveSetResult(x, W, it, True)
             # Multipliers from the QR of A^T: grad + A^T mu = 0  ->  R mu = -Q1^T grad.
-            mu = np.linalg.solve(r[:k, :k], -(q[:, :k].T @ grad))
+            mu = lapack.dtrtrs(r, -(q[:, :k].T @ grad), lower=0)[0]
             mu_tol = mu_scale * (1.0 + np.abs(grad).max(initial=0.0))
-            signed = np.array([side * mu[j] if side else np.inf for j, (_, side) in enumerate(W)])
-            worst = int(np.argmin(signed))
-            if signed[worst] >= -mu_tol:
+            worst, worst_val = -1, -mu_tol
+            for j, (_, side) in enumerate(W):
+                if side and side * mu[j] < worst_val:
+                    worst, worst_val = j, side * mu[j]
+            if worst < 0:
                 return ActiveSetResult(x, W, it, True)
             in_W[W[worst][0]] = False
             del W[worst]
