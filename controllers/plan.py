@@ -55,6 +55,22 @@ class Plan:
         """Planned acceleration at time(s) t (s), 0 beyond the horizon."""
         return np.interp(t, self.times, self.accel, right=0.0)
 
+    def state_at(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Exact planned (position, speed, accel) at time(s) t in [0, t_K] (m, m/s, m/s^2).
+
+        Constant jerk on each interval, so position is cubic and speed quadratic in time.
+        Beyond the horizon the plan stands still at its final position.
+        """
+        t = np.clip(np.asarray(t, dtype=float), 0.0, self.times[-1])
+        k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2)
+        tau = t - self.times[k]
+        jerk = self.jerk[k]
+        a0, v0, x0 = self.accel[k], self.speed[k], self.position[k]
+        accel = a0 + jerk * tau
+        speed = v0 + a0 * tau + 0.5 * jerk * tau**2
+        position = x0 + v0 * tau + 0.5 * a0 * tau**2 + jerk * tau**3 / 6.0
+        return position, speed, accel
+
     def shifted_guess(self, times: np.ndarray) -> np.ndarray:
         """The plan's accelerations at other boundary times (for warm starts)."""
         return np.interp(times, self.times, self.accel, right=0.0)
