@@ -1,0 +1,152 @@
+"""The paper's figures, from the open-loop plans and from closed-loop runs of BusDecel-v0.
+
+    python -m evaluation.figures paper [--out results/figures]
+
+writes ``paper-fig2.png`` ... ``paper-fig6.png``: position, speed and acceleration against time,
+as in the paper, with the open-loop plan at t = 0 (dashed) and the closed-loop trajectory of the
+env driven by the same controller (solid). Figs. 2-5 use LexMPC ((3), (3)+(7), (8), (10));
+Fig. 6 uses the weighted QP (11).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import bus_env  # noqa: F401  (registers BusDecel-v0)
+from controllers.mpc import LexMPC
+from controllers.plan import Plan
+
+
+@dataclass(frozen=True)
+class PaperFigure:
+    """One of the paper's plan figures: its scenario, controller and initial state."""
+
+    number: int
+    title: str
+    policy: str  # LexMPC policy, or "weighted" for QP (11)
+    speed: float
+    desired_speed: float
+    obstacle: float | None
+    stop_line: float | None = None
+
+
+PAPER_FIGURES: tuple[PaperFigure, ...] = (
+    PaperFigure(2, "LexP (3): comfortable stop within the 12 s horizon", "comfort", 11.11, 11.11,
+                None),
+    PaperFigure(3, "LexP (3)-(7): comfortable stop in front of an obstacle at 35 m", "comfort",
+                5.55, 5.55, None, stop_line=35.0),
+    PaperFigure(4, "LexP (8): beyond the comfort limit to avoid an obstacle at 30 m",
+                "at_all_cost", 11.11, 11.11, 30.0),
+    PaperFigure(5, "LexP (10): strict safety limit, obstacle at 20 m cannot be avoided",
+                "strict", 11.11, 11.11, 20.0),
+    PaperFigure(6, "QP (11): weighted approximation of Fig. 4", "weighted", 11.11, 11.11, 30.0),
+)
+
+
+def make_controller(policy: str, env: Any = None) -> Any:
+    """LexMPC for a LexP policy, WeightedMPC for ``"weighted"``."""
+    if policy == "weighted":
+        from controllers.weighted import WeightedMPC
+
+        return WeightedMPC(env=env)
+    return LexMPC(policy, env=env)
+
+
+def open_loop(fig: PaperFigure) -> Plan:
+    """The plan at t = 0 from the figure's initial state."""
+    return make_controller(fig.policy).plan(fig.speed, 0.0, fig.desired_speed, fig.obstacle,
+                                            stop_line=fig.stop_line)
+
+
+def closed_loop(fig: PaperFigure, duration: float = 12.0) -> dict[str, np.ndarray]:
+    """Run the figure's named scenario in BusDecel-v0 with its controller for ``duration`` s."""
+    env = gym.make("BusDecel-v0")
+    controller = make_controller(fig.policy, env=env)
+    obs, info = env.reset(seed=0, options={"scenario": f"paper-fig{fig.number}"})
+    log: dict[str, list[float]] = {"time": [0.0], "position": [0.0], "speed": [info["speed"]],
+                                   "accel": [info["accel"]]}
+    x0 = info["position"]
+    done = False
+    while not done and info["time"] < duration - 1e-9:
+        action, _ = controller.predict(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        log["time"].append(info["time"])
+        log["position"].append(info["position"] - x0)
+        log["speed"].append(info["speed"])
+        log["accel"].append(info["accel"])
+    env.close()
+    return {k: np.asarray(v) for k, v in log.items()}
+
+
+def plot_figure(fig: PaperFigure, plan: Plan, run: dict[str, np.ndarray] | None,
+                path: Path) -> Path:
+    """Three stacked panels x(t), v(t), a(t) like the paper's figures."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.linspace(0.0, plan.times[-1], 601)
+    x, v, a = plan.state_at(t)
+    f, axes = plt.subplots(3, 1, figsize=(6.0, 6.5), sharex=True)
+    for ax, y, key, label in zip(axes, (x, v, a), ("position", "speed", "accel"),
+                                 ("x (m)", "v (m/s)", "a (m/s²)"), strict=True):
+        ax.plot(t, y, "k--", lw=1.4, label="plan at t = 0")
+        if run is not None:
+            ax.plot(run["time"], run[key], color="tab:blue", lw=1.6, label="closed loop (env)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    bound = plan.obstacle[np.isfinite(plan.obstacle)]
+    if bound.size:
+        axes[0].axhline(bound.min(), color="tab:red", lw=1, label="obstacle")
+    axes[2].axhline(-1.23, color="tab:green", lw=0.8, ls=":", label="comfort limit")
+    if np.min(a) < -2.0:
+        axes[2].axhline(-3.7, color="tab:red", lw=0.8, ls=":", label="safety limit")
+    axes[2].set_xlabel("Time (s)")
+    axes[2].set_xlim(0, 12)
+    axes[0].legend(loc="lower right", fontsize=8)
+    axes[2].legend(loc="lower right", fontsize=8)
+    f.suptitle(f"Fig. {fig.number}: {fig.title}", fontsize=10)
+    f.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    f.savefig(path, dpi=120)
+    plt.close(f)
+    return path
+
+
+def paper_figures(out: Path, closed: bool = True,
+                  progress: Callable[[str], None] = print) -> list[Path]:
+    """Write Figs. 2-6 to ``out``; returns the files written."""
+    written = []
+    for fig in PAPER_FIGURES:
+        plan = open_loop(fig)
+        run = closed_loop(fig) if closed else None
+        path = plot_figure(fig, plan, run, out / f"paper-fig{fig.number}.png")
+        progress(f"wrote {path}")
+        written.append(path)
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m evaluation.figures",
+                                     description="Write the paper's figures as PNG files.")
+    parser.add_argument("which", nargs="?", default="paper", choices=["paper"],
+                        help="which figures (default: paper)")
+    parser.add_argument("--out", type=Path, default=Path("results/figures"))
+    parser.add_argument("--open-loop-only", action="store_true",
+                        help="skip the closed-loop runs")
+    args = parser.parse_args(argv)
+    paper_figures(args.out, closed=not args.open_loop_only)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

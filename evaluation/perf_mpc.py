@@ -1,0 +1,207 @@
+"""``python -m evaluation.perf mpc``: time per ``plan()`` of the paper's MPC formulations.
+
+Times, over random states with obstacles, LexMPC strict (10), at_all_cost (8) and WeightedMPC
+(11), and in the same run the same problems written the way a careful Python user would: cvxpy
+with its default solver and ``cp.Parameter``s reused across solves (LexP as a chain of problems,
+each level's optimum fixed as a constraint with a tolerance). cvxpy is a benchmark-only extra
+(``pip install -e .[bench]``). Prints medians, p99s, the ratios against cvxpy and against the
+paper's timings (200 ms for (10), 150 ms for (11) on an i5-6500), and the largest difference in
+acceleration between the two implementations.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bus_env.params import BusParams
+from controllers.motion import AffineMotion, interval_grid
+
+PAPER_MS = {"strict": 200.0, "weighted": 150.0}
+
+
+@dataclass(frozen=True)
+class RandomState:
+    """An initial state with an obstacle ahead (m/s, m/s^2, m/s, m)."""
+
+    speed: float
+    accel: float
+    desired_speed: float
+    obstacle: float
+
+
+def random_states(n: int, seed: int = 0) -> list[RandomState]:
+    """``n`` states: speeds 2-11.11 m/s, accelerations -2..0.5, obstacles 10-90 m ahead."""
+    rng = np.random.default_rng(seed)
+    return [RandomState(float(rng.uniform(2.0, 11.11)), float(rng.uniform(-2.0, 0.5)), 11.11,
+                        float(rng.uniform(10.0, 90.0))) for _ in range(n)]
+
+
+class CvxpyLexMPC:
+    """LexP (10) or (8) in cvxpy with parameters, solved level by level (benchmark baseline)."""
+
+    def __init__(self, policy: str, params: BusParams | None = None, tol: float = 1e-7) -> None:
+        import cvxpy as cp
+
+        self.cp = cp
+        p = params or BusParams()
+        m = AffineMotion.build(interval_grid(p.T, p.N))
+        K, n = m.K, m.K - 1
+        self.v0, self.a0 = cp.Parameter(), cp.Parameter()
+        self.vdes, self.xobs = cp.Parameter(), cp.Parameter()
+        u = cp.Variable(n)
+        self.u = u
+
+        def aff(triple: tuple[np.ndarray, np.ndarray, np.ndarray]) -> Any:
+            Q, qv, qa = triple
+            return Q @ u + qv * self.v0 + qa * self.a0
+
+        x, v, vm = aff(m.position), aff(m.speed), aff(m.mid_speed)
+        base = [v[K] == 0, v[1:K] >= 0, v[1:K] <= p.max_speed, vm >= 0, vm <= p.max_speed]
+        w = cp.Variable(K, nonneg=True)
+        s = cp.Variable(n, nonneg=True)
+        objectives = []
+        if policy == "strict":
+            base += [cp.abs(u) <= p.safety_accel, x[1:] <= self.xobs + w]
+            objectives.append(cp.sum_squares(w))
+        else:
+            base += [x[1:] <= self.xobs, w == 0]
+        base += [cp.abs(u) <= p.comfort_accel + s]
+        objectives.append(cp.sum_squares(s))
+        objectives += [cp.square(v[k] - self.vdes) for k in range(1, K)]
+        self.fixed = [cp.Parameter(nonneg=True) for _ in objectives]
+        self.problems = []
+        for i, obj in enumerate(objectives):
+            cons = base + [objectives[j] <= self.fixed[j] for j in range(i)]
+            self.problems.append(cp.Problem(cp.Minimize(obj), cons))
+        self.tol = tol
+
+    def plan(self, speed: float, accel: float, desired_speed: float,
+             obstacle: float) -> np.ndarray:
+        """Accelerations a_1..a_{N-1} of the lexicographic optimum (NaN if a level fails)."""
+        self.v0.value, self.a0.value = speed, accel
+        self.vdes.value, self.xobs.value = desired_speed, obstacle
+        for problem, fixed in zip(self.problems, self.fixed, strict=True):
+            try:
+                value = problem.solve()
+            except self.cp.error.SolverError:
+                return np.full(self.u.shape, np.nan)
+            if value is None or not np.isfinite(value):
+                return np.full(self.u.shape, np.nan)
+            fixed.value = max(float(value), 0.0) * (1 + 1e-6) + self.tol
+        return np.asarray(self.u.value)
+
+
+class CvxpyWeightedMPC:
+    """QP (11) in cvxpy with parameters (benchmark baseline)."""
+
+    def __init__(self, params: BusParams | None = None) -> None:
+        import cvxpy as cp
+
+        p = params or BusParams()
+        m = AffineMotion.build(interval_grid(p.T, p.N))
+        K, n = m.K, m.K - 1
+        self.v0, self.a0 = cp.Parameter(), cp.Parameter()
+        self.vdes, self.xobs = cp.Parameter(), cp.Parameter()
+        u = cp.Variable(n)
+        self.u = u
+
+        def aff(triple: tuple[np.ndarray, np.ndarray, np.ndarray]) -> Any:
+            Q, qv, qa = triple
+            return Q @ u + qv * self.v0 + qa * self.a0
+
+        x, v, vm = aff(m.position), aff(m.speed), aff(m.mid_speed)
+        w = cp.Variable(K, nonneg=True)
+        s = cp.Variable(n, nonneg=True)
+        g = p.gamma
+        cost = cp.sum_squares(w + p.alpha) + cp.sum_squares(s + p.beta)
+        for k in range(1, K + 1):
+            cost += g ** (K - k + 0.5) * cp.square(vm[k - 1] - self.vdes)
+            cost += g ** (K - k) * cp.square(v[k] - self.vdes)
+        cons = [v[K] == 0, v[1:K] >= 0, v[1:K] <= p.max_speed, vm >= 0, vm <= p.max_speed,
+                cp.abs(u) <= p.safety_accel, cp.abs(u) <= p.comfort_accel + s,
+                x[1:] <= self.xobs + w]
+        self.problem = cp.Problem(cp.Minimize(cost), cons)
+
+    def plan(self, speed: float, accel: float, desired_speed: float,
+             obstacle: float) -> np.ndarray:
+        self.v0.value, self.a0.value = speed, accel
+        self.vdes.value, self.xobs.value = desired_speed, obstacle
+        self.problem.solve()
+        return np.asarray(self.u.value)
+
+
+def _time_calls(fn: Any, states: list[RandomState]) -> tuple[np.ndarray, list[np.ndarray]]:
+    times, outputs = [], []
+    for s in states:
+        t0 = time.perf_counter()
+        out = fn(s)
+        times.append(time.perf_counter() - t0)
+        outputs.append(out)
+    return np.array(times) * 1e3, outputs
+
+
+def run_mpc_benchmark(n_states: int = 1000, n_cvxpy: int = 100, seed: int = 0,
+                      progress: bool = True) -> list[dict[str, Any]]:
+    """Time LexMPC strict/at_all_cost, WeightedMPC and their cvxpy versions; one row each."""
+    from controllers.mpc import LexMPC
+
+    states = random_states(n_states, seed)
+    rows: list[dict[str, Any]] = []
+    ours: dict[str, tuple[np.ndarray, list[np.ndarray]]] = {}
+    candidates: list[tuple[str, Any]] = [("strict", LexMPC("strict")),
+                                         ("at_all_cost", LexMPC("at_all_cost"))]
+    try:
+        from controllers.weighted import WeightedMPC
+
+        candidates.append(("weighted", WeightedMPC()))
+    except ImportError:  # pragma: no cover - until WeightedMPC lands
+        pass
+    for name, ctrl in candidates:
+        ctrl.plan(11.11, 0.0, 11.11, 30.0)  # build the cached structures outside the timing
+        ms, plans = _time_calls(
+            lambda s, c=ctrl: c.plan(s.speed, s.accel, s.desired_speed, s.obstacle), states)
+        ours[name] = (ms, [p.accel[1:-1] for p in plans])
+        statuses = {p.status for p in plans}
+        rows.append({"formulation": name, "implementation": "lexbus", "calls": len(states),
+                     "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+                     "statuses": sorted(statuses)})
+        if progress:
+            print(f"  lexbus {name:12s} median {np.median(ms):8.3f} ms  "
+                  f"p99 {np.percentile(ms, 99):8.3f} ms  statuses {sorted(statuses)}")
+    try:
+        import cvxpy  # noqa: F401
+    except ImportError:
+        print("  cvxpy not installed (pip install -e .[bench]): no baseline")
+        return rows
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+    sub = states[:n_cvxpy]
+    baselines = [("strict", CvxpyLexMPC("strict")), ("at_all_cost", CvxpyLexMPC("at_all_cost"))]
+    if "weighted" in ours:
+        baselines.append(("weighted", CvxpyWeightedMPC()))
+    for name, base in baselines:
+        base.plan(11.11, 0.0, 11.11, 30.0)
+        ms, accels = _time_calls(
+            lambda s, b=base: b.plan(s.speed, s.accel, s.desired_speed, s.obstacle), sub)
+        pairs = list(zip(accels, ours[name][1][: len(sub)], strict=True))
+        failed = sum(1 for a, _ in pairs if not np.all(np.isfinite(a)))
+        diff = max((float(np.max(np.abs(a - b))) for a, b in pairs if np.all(np.isfinite(a))),
+                   default=float("nan"))
+        ours_med = float(np.median(ours[name][0]))
+        row = {"formulation": name, "implementation": "cvxpy+parameters", "calls": len(sub),
+               "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+               "max_accel_difference": diff, "failed": failed, "speedup_vs_cvxpy": float(np.median(ms)) / ours_med}
+        if name in PAPER_MS:
+            row["speedup_vs_paper"] = PAPER_MS[name] / ours_med
+        rows.append(row)
+        if progress:
+            paper = (f", {PAPER_MS[name] / ours_med:6.0f}x faster than the paper"
+                     if name in PAPER_MS else "")
+            print(f"  cvxpy  {name:12s} median {np.median(ms):8.3f} ms  "
+                  f"p99 {np.percentile(ms, 99):8.3f} ms  -> lexbus {row['speedup_vs_cvxpy']:6.1f}x "
+                  f"faster{paper}; max |a diff| {diff:.1e} m/s^2; cvxpy failed {failed}/{len(sub)}")
+    return rows
