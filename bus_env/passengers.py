@@ -86,6 +86,7 @@ from bus_env.params import BusParams
 __all__ = ["PassengerConfig", "PassengerPopulation", "PassengerReport"]
 
 _BALANCED, _SWING, _RECOVER = 0, 1, 2
+_INF = math.inf
 _DEFAULT_PARAMS = BusParams()
 
 # ranges whose lower bound may be 0 (all others must be > 0)
@@ -352,6 +353,7 @@ class PassengerPopulation:
         self._mode = np.zeros(n, dtype=np.int8)
         self._timer = np.zeros(n, dtype=np.int64)
         self._fallen = np.zeros(n, dtype=bool)  # over the whole population (by original id)
+        self._any_fallen = False
         self._margin_all = np.ones(n)
         self._stepping = 0
         # acceleration history of substep means; entries before reset are 0 (bus at rest)
@@ -363,6 +365,8 @@ class PassengerPopulation:
         self._quiet: float | None = 0.0  # constant accel at which everyone is at equilibrium
         self._quiet_margin = 1.0
         self._lifted: dict[int, np.ndarray] = {}
+        self._rlifted: dict[int, np.ndarray] = {}
+        self._mids: dict[int, np.ndarray] = {}
         self._eq_cache: tuple[float, np.ndarray] | None = None
         self.total_steps = 0
         self.total_falls = 0
@@ -374,6 +378,7 @@ class PassengerPopulation:
         self._negLc = -self._Lc
         self._inv_w2c = self._inv_w2[:, None]
         self._didx: dict[int, np.ndarray] = {}
+        self._pconst: np.ndarray | None = None  # built by _advance_events
 
     def _build_matrices(self, lag: np.ndarray, tau_c: np.ndarray) -> None:
         """Exact discretisation over one substep of the three regimes (P free, P at +S, at -S)."""
@@ -437,16 +442,18 @@ class PassengerPopulation:
         total = 0.0
         for seg in segments:
             dur, a0, jerk = seg
-            if not (math.isfinite(dur) and math.isfinite(a0) and math.isfinite(jerk)) \
-                    or dur < 0:
+            # chained comparisons are False for NaN
+            if not (0.0 <= dur < _INF and -_INF < a0 < _INF and -_INF < jerk < _INF):
                 raise ValueError(f"segments: bad segment {seg!r} (need finite, duration >= 0)")
             if quiet is not None and (jerk != 0.0 or a0 != quiet):
                 quiet = None
             total += dur
         self.time += total
+        if not self._ids.size:  # O(1): nobody left standing (or nobody at all)
+            return PassengerReport(0, 0, -1.0 if self._fallen.size else 1.0)
         if quiet is None:
             self._quiet = None
-        if quiet is not None:  # O(1): everyone at rest in this constant acceleration
+        else:  # O(1): everyone at rest in this constant acceleration
             ph = self._phase + total
             nsub = math.floor(ph / h + 1e-9)
             self._phase = max(0.0, ph - nsub * h)
@@ -459,8 +466,12 @@ class PassengerPopulation:
             dur, a0, jerk = segments[0]
             ksub = round(dur / h)
             if ksub >= 1 and abs(dur - ksub * h) <= eps:
-                mids = (np.arange(ksub) + 0.5) * h
-                return self._advance(a0 + jerk * mids)
+                if jerk == 0.0:
+                    return self._advance(np.full(ksub, a0), True)
+                mids = self._mids.get(ksub)
+                if mids is None:
+                    mids = self._mids[ksub] = (np.arange(ksub) + 0.5) * h
+                return self._advance(a0 + jerk * mids, False)
         means: list[float] = []
         phase, pend = self._phase, self._pending
         for dur, a0, jerk in segments:
@@ -526,8 +537,47 @@ class PassengerPopulation:
         self._lifted[m] = out
         return out
 
-    def _advance(self, abar: np.ndarray) -> PassengerReport:
-        """Integrate over the completed substeps whose mean accelerations are ``abar``."""
+    def _regime_matrices(self, w: int) -> np.ndarray:
+        """Lifted maps of ``[y0, a_0..a_{w-1}, c*_0..c*_{w-1}, 1]`` over w substeps per regime.
+
+        Shape ``(3 n, 5 w, 2 w + 4)``, row block ``3 i + r`` for passenger i held in regime r
+        (0 free, 1 P at +S, 2 P at -S). Output rows: the capture-point offsets
+        ``(ξ - a/ω²)/S`` after each substep (w rows), ``P_des/S`` at the start of each substep
+        (w rows) and the states after each substep (3 w rows). Inputs past the end of a
+        window are padded with zeros: the map is causal, so the rows that matter do not see them.
+        """
+        cached = self._rlifted.get(w)
+        if cached is not None:
+            return cached
+        phi = self._Phi  # (n, 3, 3, 3)
+        gam = self._Gam
+        n = phi.shape[0]
+        cols = 2 * w + 4
+        out = np.zeros((n, 3, 5 * w, cols))
+        r = np.zeros((n, 3, 3, cols))
+        r[:, :, :, :3] = np.eye(3)
+        invs = self._invS[:, None, None]
+        shift = (self._inv_w2 * self._invS)[:, None]
+        k = self._kappa
+        for j in range(w):
+            out[:, :, w + j] = ((1.0 + k) * r[:, :, 0] - k * r[:, :, 2]) * invs
+            out[:, :, w + j, 3 + j] -= shift
+            r = phi @ r
+            r[:, :, :, 3 + j] += gam[:, :, :, 0]
+            r[:, :, :, 3 + w + j] += gam[:, :, :, 1]
+            r[:, :, :, cols - 1] += gam[:, :, :, 2]
+            out[:, :, j] = r[:, :, 0] * invs
+            out[:, :, j, 3 + j] -= shift
+            out[:, :, 2 * w + 3 * j:2 * w + 3 * j + 3] = r
+        out = out.reshape(3 * n, 5 * w, cols)
+        self._rlifted[w] = out
+        return out
+
+    def _advance(self, abar: np.ndarray, constant: bool | None = None) -> PassengerReport:
+        """Integrate over the completed substeps whose mean accelerations are ``abar``.
+
+        ``constant`` tells whether all of ``abar`` is the same value (None: find out).
+        """
         start = self._push_history(abar)
         m = abar.size
         n = self._ids.size
@@ -541,18 +591,23 @@ class PassengerPopulation:
         cstar *= self._inv_w2c
         np.minimum(cstar, self._Lc, out=cstar)
         np.maximum(cstar, self._negLc, out=cstar)
-        report = None
-        if self._stepping == 0 and m <= 64:
+        if m <= 64:
             report = self._advance_batch(abar, cstar)
-        if report is None:
-            report = self._advance_loop(abar, cstar)
-        last = abar[-1]
-        if abar[0] == last and (m == 1 or np.all(abar == last)):
-            self._check_quiet(float(last))
+        else:
+            report = self._advance_events(abar, cstar, np.arange(n), 1.0)
+        if constant is None:
+            last = abar[-1]
+            constant = bool(abar[0] == last and (m == 1 or np.all(abar == last)))
+        if constant:
+            self._check_quiet(float(abar[-1]))
         return report
 
-    def _advance_batch(self, abar: np.ndarray, cstar: np.ndarray) -> PassengerReport | None:
-        """All substeps at once in the free regime; None if anyone saturates or loses balance."""
+    def _advance_batch(self, abar: np.ndarray, cstar: np.ndarray) -> PassengerReport:
+        """All substeps at once in the free regime for whoever stays free and balanced.
+
+        Passengers who saturate, lose balance or are in a recovery step are left to
+        :meth:`_advance_events`.
+        """
         m = abar.size
         big = self._lifted_matrices(m)
         n = cstar.shape[0]
@@ -562,12 +617,170 @@ class PassengerPopulation:
         vec[:, 3 + m:, 0] = cstar
         out = (big @ vec)[:, :, 0]
         q = np.abs(out[:, :2 * m])
-        if q.max() > 1.0:
-            return None
-        emax = float(q[:, :m].max())
-        self._y = out[:, 2 * m:]
-        self._margin_all[self._ids] = 1.0 - q[:, m - 1]
-        return PassengerReport(0, 0, 1.0 - emax if not self._fallen.any() else -1.0)
+        if self._stepping == 0 and q.max() <= 1.0:
+            emax = float(q[:, :m].max())
+            self._y = out[:, 2 * m:]
+            self._margin_all[self._ids] = 1.0 - q[:, m - 1]
+            return PassengerReport(0, 0, 1.0 - emax if not self._any_fallen else -1.0)
+        # per passenger: free throughout (P_des within the support) and no event on the way
+        qo = q[:, :m].max(axis=1)
+        free = q[:, m:].max(axis=1) <= 1.0
+        good = free & (qo <= 1.0)
+        stepping = None
+        if self._stepping:
+            mode = self._mode
+            stepping = mode != _BALANCED
+            timer = self._timer + m
+            # swinging: the margin does not matter, but touch-down must not fall in this step
+            swing = mode == _SWING
+            good[swing] = free[swing] & (timer[swing] < self._nswing)
+            stepping &= good
+        bad = ~good
+        mmin = 1.0
+        if not bad.all():
+            self._y[good] = out[good, 2 * m:]
+            self._margin_all[self._ids[good]] = 1.0 - q[good, m - 1]
+            mmin = 1.0 - float(qo[good].max())
+            if stepping is not None:
+                # a recovery ending in this step ends with the margin >= 0: balanced again
+                self._timer[stepping] = timer[stepping]
+                mode[stepping & (timer >= self._nstep) & (mode == _RECOVER)] = _BALANCED
+                if not bad.any():
+                    self._stepping = int(np.count_nonzero(mode != _BALANCED))
+                    if self._any_fallen:
+                        mmin = -1.0
+                    return PassengerReport(0, 0, max(-1.0, mmin))
+        return self._advance_events(abar, cstar, np.flatnonzero(bad), mmin)
+
+    def _advance_events(self, abar: np.ndarray, cstar: np.ndarray, sel: np.ndarray,
+                        mmin: float) -> PassengerReport:
+        """Exact event-to-event propagation of the (active) passengers ``sel``.
+
+        A passenger's saturation regime only changes at substep boundaries where ``P_des``
+        crosses ``±S``, and the state is only reset at a touch-down (or left behind at a fall),
+        so each passenger is propagated with the lifted map of its current regime
+        (:meth:`_regime_matrices`) up to its next regime change, touch-down or fall, all of them
+        in one matrix product; the start and end of a recovery step are read off the margins on
+        the way. This repeats until everyone has reached the end of the step. The result is
+        that of the substep-by-substep loop (:meth:`_advance_loop`), up to round-off.
+        """
+        m = abar.size
+        w = min(m, 25)
+        big = self._regime_matrices(w)
+        kappa1, kappa = 1.0 + self._kappa, self._kappa
+        nswing = self._nswing
+        na = sel.size
+        pconst = self._pconst
+        if pconst is None:
+            pconst = self._pconst = np.stack(
+                [self._S, self._inv_w2, self._reach, self._nstep, 3 * np.arange(self._S.size)],
+                axis=1)
+        y = self._y[sel].tolist()
+        mode = self._mode[sel].tolist()
+        timer = self._timer[sel].tolist()
+        S, iw2, reach, nstep, rows3 = pconst[sel].T.tolist()
+        nstep = [int(v) for v in nstep]
+        rows3 = [int(v) for v in rows3]
+        pad = [0.0] * w
+        apad = abar.tolist() + pad
+        cpad = [c + pad for c in cstar[sel].tolist()]
+        k0 = [0] * na
+        last = [1.0] * na
+        fall = []
+        new_steps = 0
+        qmax = 1.0 - mmin
+        act = list(range(na))
+        one = [1.0]
+        while act:
+            rows = []
+            vecs = []
+            regs = []
+            for i in act:
+                yi = y[i]
+                k = k0[i]
+                pdes = kappa1 * yi[0] - kappa * yi[2] - apad[k] * iw2[i]
+                r = 1 if pdes > S[i] else (2 if pdes < -S[i] else 0)
+                regs.append(r)
+                rows.append(rows3[i] + r)
+                vecs.append(yi + apad[k:k + w] + cpad[i][k:k + w] + one)
+            out = (big[rows] @ np.array(vecs)[:, :, None])[:, :, 0].tolist()
+            still = []
+            for i, r, o in zip(act, regs, out):
+                k = k0[i]
+                rem = min(m - k, w)
+                md = mode[i]
+                toff = timer[i] + 1  # timer after relative substep j is j + toff
+                tev = nswing - toff if md == _SWING else (nstep[i] - toff if md == _RECOVER
+                                                          else w)
+                e = rem - 1
+                event = 0  # 1 touch-down, 2 fall
+                for j in range(rem):
+                    qj = o[j]
+                    if qj < 0.0:
+                        qj = -qj
+                    if md == _SWING:
+                        if j == tev:
+                            e, event = j, 1
+                            break
+                    elif qj > 1.0:
+                        if md == _RECOVER:
+                            if qj > qmax:
+                                qmax = qj
+                            e, event = j, 2
+                            break
+                        new_steps += 1  # balance lost: a recovery step starts
+                        md, toff = _SWING, -j
+                        tev = nswing + j
+                    elif j == tev:  # md == _RECOVER, the recovery is over
+                        md = _BALANCED
+                    if qj > qmax:
+                        qmax = qj
+                    if j + 1 < rem:
+                        p = o[w + j + 1]
+                        if r == 0:
+                            if p > 1.0 or p < -1.0:
+                                e = j
+                                break
+                        elif not (p > 1.0 if r == 1 else p < -1.0):
+                            e = j
+                            break
+                base = 2 * w + 3 * e
+                yn = o[base:base + 3]
+                qe = o[e]
+                if event == 1:  # touch-down: feet placed under the capture point
+                    off = apad[k + e] * iw2[i]
+                    if abs(yn[0] - off) > reach[i]:
+                        fall.append(i)
+                    yn[0] = off
+                    yn[1] = 0.0
+                    qe = 0.0
+                    md = _RECOVER
+                elif event == 2:
+                    fall.append(i)
+                y[i] = yn
+                mode[i] = md
+                if md != _BALANCED:
+                    timer[i] = e + toff
+                last[i] = 1.0 - abs(qe)
+                k0[i] = k = k + e + 1
+                if k < m and not (fall and fall[-1] == i):
+                    still.append(i)
+            act = still
+        self._y[sel] = y
+        self._mode[sel] = mode
+        self._timer[sel] = timer
+        self._margin_all[self._ids[sel]] = last
+        new_falls = len(fall)
+        if new_falls:
+            keep = np.ones(self._ids.size, dtype=bool)
+            keep[sel[fall]] = False
+            self._drop(keep)
+            self._margin_all[self._fallen] = -1.0
+        self._stepping = int(np.count_nonzero(self._mode != _BALANCED))
+        mmin = -1.0 if self._any_fallen else 1.0 - qmax
+        self.total_steps += new_steps
+        self.total_falls += new_falls
+        return PassengerReport(new_steps, new_falls, max(-1.0, min(1.0, mmin)))
 
     def _advance_loop(self, abar: np.ndarray, cstar: np.ndarray) -> PassengerReport:
         """Sequential substeps with saturation and recovery-step / fall events."""
@@ -624,7 +837,7 @@ class PassengerPopulation:
                 self._margin_all[self._fallen] = -1.0
             self._stepping = int(np.count_nonzero(self._mode != _BALANCED))
             mmin = min(mmin, float(margin.min()))
-        if self._fallen.any():
+        if self._any_fallen:
             mmin = -1.0
         self.total_steps += new_steps
         self.total_falls += new_falls
@@ -633,10 +846,13 @@ class PassengerPopulation:
     def _drop(self, keep: np.ndarray) -> None:
         """Remove fallen passengers from the active arrays."""
         self._fallen[self._ids[~keep]] = True
+        self._any_fallen = bool(self._fallen.any())
         for name in ("_ids", "_omega", "_inv_w2", "_S", "_invS", "_L", "_negL", "_reach", "_ndelay",
                      "_nstep", "_Phi", "_Gam", "_y", "_mode", "_timer"):
             setattr(self, name, getattr(self, name)[keep])
         self._lifted = {k: v[keep] for k, v in self._lifted.items()}
+        self._rlifted = {k: v.reshape(-1, 3, *v.shape[1:])[keep].reshape(-1, *v.shape[1:])
+                         for k, v in self._rlifted.items()}
         self._derived_columns()
         self._eq_cache = None
 
@@ -664,4 +880,4 @@ class PassengerPopulation:
         margin = 1.0 - np.abs(y_eq[:, 0] - a * self._inv_w2) * self._invS
         self._margin_all[self._ids] = margin
         self._quiet = a
-        self._quiet_margin = -1.0 if self._fallen.any() else float(margin.min(initial=1.0))
+        self._quiet_margin = -1.0 if self._any_fallen else float(margin.min(initial=1.0))

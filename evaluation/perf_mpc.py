@@ -194,7 +194,8 @@ def run_mpc_benchmark(n_states: int = 1000, n_cvxpy: int = 100, seed: int = 0,
         ours_med = float(np.median(ours[name][0]))
         row = {"formulation": name, "implementation": "cvxpy+parameters", "calls": len(sub),
                "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
-               "max_accel_difference": diff, "failed": failed, "speedup_vs_cvxpy": float(np.median(ms)) / ours_med}
+               "max_accel_difference": diff, "failed": failed,
+               "speedup_vs_cvxpy": float(np.median(ms)) / ours_med}
         if name in PAPER_MS:
             row["speedup_vs_paper"] = PAPER_MS[name] / ours_med
         rows.append(row)
