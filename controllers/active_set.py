@@ -73,33 +73,21 @@ def _psd_solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _independent_rows(C: np.ndarray, candidates: list[tuple[int, int]]) -> list[tuple[int, int]]:
-    """Greedy subset of candidate rows, in order, that are linearly independent.
+    """A maximal linearly independent subset of the candidate rows.
 
-    Without pivoting, the QR factorisation of the candidates' transpose has a negligible
-    diagonal entry R_jj exactly when row j depends on the rows before it.
+    One LAPACK QR with column pivoting (dgeqp3) of the candidates' transpose: the first
+    ``rank`` pivots index independent rows.
     """
     if not candidates:
         return []
     rows = C[[i for i, _ in candidates]]
-    r = np.linalg.qr(rows.T, mode="r")
-    k = min(r.shape)
-    diag = np.abs(np.diag(r[:k, :k]))
-    norms = np.sqrt(np.einsum("ij,ij->i", rows, rows))
-    keep = diag > 1e-9 * np.maximum(norms[:k], 1e-300)
-    if len(candidates) <= k and bool(np.all(keep)):
-        return list(candidates)
-    # Some row depends on earlier ones (and perturbs later diagonals): greedy Gram-Schmidt.
-    basis: list[np.ndarray] = []
-    kept: list[tuple[int, int]] = []
-    for i, side in candidates:
-        res = C[i].copy()
-        for q in basis:
-            res -= (q @ res) * q
-        rn = float(np.sqrt(res @ res))
-        if rn > 1e-9 * float(np.sqrt(C[i] @ C[i])) and len(basis) < C.shape[1]:
-            basis.append(res / rn)
-            kept.append((i, side))
-    return kept
+    qr, jpvt, _, _, _ = lapack.dgeqp3(np.asfortranarray(rows.T))
+    k = min(qr.shape)
+    diag = np.abs(np.diag(qr[:k, :k]))
+    if diag.size == 0 or diag[0] == 0.0:
+        return []
+    rank = int(np.sum(diag > 1e-9 * diag[0]))
+    return [candidates[j - 1] for j in sorted(jpvt[:rank])]
 
 
 def solve_active_set(
