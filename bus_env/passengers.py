@@ -66,10 +66,15 @@ Numerics. The dynamics are integrated on a fixed grid of ``substep`` (s) aligned
 the start of the substep, and each regime's linear ODE is discretised exactly (matrix
 exponential). Env steps that do not end on the grid leave a partial substep pending, finished by
 the next call, so the counts do not depend on how the same acceleration history is cut into env
-steps. Speed: substeps of an env step during which nobody saturates or steps are propagated all
-at once with precomputed lifted matrices (one batched matmul); only saturation / step events fall
-back to a sequential loop; and a population at rest in a constant acceleration (within everyone's
-capacity) is skipped in O(1).
+steps. Speed: the substeps of an env step are propagated all at once with precomputed lifted
+matrices (one batched matmul) for every passenger who stays in the free regime without an event;
+the others (saturating, losing balance, stepping) are propagated from event to event: a
+passenger's regime only changes where ``P_des`` crosses ``±S``, so each pass takes everyone to
+their next regime change, touch-down or fall with the lifted map of their current regime (a few
+passes per env step instead of one per substep; :meth:`PassengerPopulation._advance_loop` is the
+plain substep loop they reproduce, kept as the reference for the tests). A population at rest in
+a constant acceleration (within everyone's capacity), or with nobody left standing, is skipped in
+O(1).
 """
 
 from __future__ import annotations
@@ -583,16 +588,21 @@ class PassengerPopulation:
         n = self._ids.size
         if n == 0:
             return PassengerReport(0, 0, -1.0 if self._fallen.size else 1.0)
-        # delayed lean targets c*(k) for each passenger and substep: (n, m)
-        didx = self._didx.get(m)
-        if didx is None:
-            didx = self._didx[m] = np.arange(m)[None, :] - self._ndelay[:, None]
-        cstar = self._hist.take(didx + start)
+        # inputs of the lifted maps: state, substep means and the delayed lean targets c*(k)
+        # of each passenger and substep, (n, 3 + 2 m), filled in place
+        cached = self._didx.get(m)
+        if cached is None:
+            rel = np.arange(m)[None, :] - self._ndelay[:, None] + (self._hlen - 1)
+            cached = self._didx[m] = (rel, np.empty((n, 3 + 2 * m)))
+        rel, vec = cached
+        vec[:, :3] = self._y
+        vec[:, 3:3 + m] = abar
+        cstar = vec[:, 3 + m:]
+        np.take(self._hist[start - (self._hlen - 1):], rel, out=cstar)
         cstar *= self._inv_w2c
-        np.minimum(cstar, self._Lc, out=cstar)
-        np.maximum(cstar, self._negLc, out=cstar)
+        np.clip(cstar, self._negLc, self._Lc, out=cstar)
         if m <= 64:
-            report = self._advance_batch(abar, cstar)
+            report = self._advance_batch(vec, m)
         else:
             report = self._advance_events(abar, cstar, np.arange(n), 1.0)
         if constant is None:
@@ -602,26 +612,24 @@ class PassengerPopulation:
             self._check_quiet(float(abar[-1]))
         return report
 
-    def _advance_batch(self, abar: np.ndarray, cstar: np.ndarray) -> PassengerReport:
-        """All substeps at once in the free regime for whoever stays free and balanced.
+    def _advance_batch(self, vec: np.ndarray, m: int) -> PassengerReport:
+        """All m substeps at once in the free regime for whoever stays free and balanced.
 
+        ``vec`` holds the inputs ``[y0, a_0..a_{m-1}, c*_0..c*_{m-1}]`` of each passenger.
         Passengers who saturate, lose balance or are in a recovery step are left to
         :meth:`_advance_events`.
         """
-        m = abar.size
         big = self._lifted_matrices(m)
-        n = cstar.shape[0]
-        vec = np.empty((n, 3 + 2 * m, 1))
-        vec[:, :3, 0] = self._y
-        vec[:, 3:3 + m, 0] = abar
-        vec[:, 3 + m:, 0] = cstar
-        out = (big @ vec)[:, :, 0]
+        out = (big @ vec[:, :, None])[:, :, 0]
         q = np.abs(out[:, :2 * m])
         if self._stepping == 0 and q.max() <= 1.0:
             emax = float(q[:, :m].max())
             self._y = out[:, 2 * m:]
-            self._margin_all[self._ids] = 1.0 - q[:, m - 1]
-            return PassengerReport(0, 0, 1.0 - emax if not self._any_fallen else -1.0)
+            if self._any_fallen:
+                self._margin_all[self._ids] = 1.0 - q[:, m - 1]
+                return PassengerReport(0, 0, -1.0)
+            np.subtract(1.0, q[:, m - 1], out=self._margin_all)
+            return PassengerReport(0, 0, 1.0 - emax)
         # per passenger: free throughout (P_des within the support) and no event on the way
         qo = q[:, :m].max(axis=1)
         free = q[:, m:].max(axis=1) <= 1.0
@@ -650,7 +658,7 @@ class PassengerPopulation:
                     if self._any_fallen:
                         mmin = -1.0
                     return PassengerReport(0, 0, max(-1.0, mmin))
-        return self._advance_events(abar, cstar, np.flatnonzero(bad), mmin)
+        return self._advance_events(vec[0, 3:3 + m], vec[:, 3 + m:], np.flatnonzero(bad), mmin)
 
     def _advance_events(self, abar: np.ndarray, cstar: np.ndarray, sel: np.ndarray,
                         mmin: float) -> PassengerReport:
@@ -705,7 +713,7 @@ class PassengerPopulation:
                 vecs.append(yi + apad[k:k + w] + cpad[i][k:k + w] + one)
             out = (big[rows] @ np.array(vecs)[:, :, None])[:, :, 0].tolist()
             still = []
-            for i, r, o in zip(act, regs, out):
+            for i, r, o in zip(act, regs, out, strict=True):
                 k = k0[i]
                 rem = min(m - k, w)
                 md = mode[i]
@@ -783,7 +791,11 @@ class PassengerPopulation:
         return PassengerReport(new_steps, new_falls, max(-1.0, min(1.0, mmin)))
 
     def _advance_loop(self, abar: np.ndarray, cstar: np.ndarray) -> PassengerReport:
-        """Sequential substeps with saturation and recovery-step / fall events."""
+        """Sequential substeps with saturation and recovery-step / fall events.
+
+        The reference implementation of what :meth:`_advance_batch` and :meth:`_advance_events`
+        compute (not used by :meth:`step`; the tests compare against it).
+        """
         new_steps = new_falls = 0
         mmin = 1.0
         kappa = self._kappa

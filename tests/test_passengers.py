@@ -251,3 +251,55 @@ def test_rest_is_quiescent_and_balanced() -> None:
     # after braking and coming back to rest, the population settles back to quiescence
     run(pop, FIG2 + [(20.0, 0.0, 0.0)])
     assert pop.step([(0.1, 0.0, 0.0)]).min_margin == pytest.approx(1.0, abs=1e-5)
+
+
+# 8 ---------------------------------------------------------------------------------------
+def _random_history(rng: np.random.Generator, duration: float) -> list[Segment]:
+    """Jumps, ramps, emergency holds and rests: saturations, steps, touch-downs and falls."""
+    segs: list[Segment] = []
+    t, a = 0.0, 0.0
+    while t < duration:
+        dur = float(rng.uniform(0.01, 2.0) if rng.random() < 0.6 else rng.uniform(0.0, 0.3))
+        kind = rng.integers(4)
+        if kind == 0:
+            a = float(rng.choice([-3.7, -2.5, -1.6, -1.23, 0.0, 1.4]))
+            segs.append((dur, a, 0.0))
+        elif kind == 1:
+            jerk = float(rng.uniform(-8.0, 8.0))
+            segs.append((dur, a, jerk))
+            a += jerk * dur
+        elif kind == 2:
+            a = 0.0
+            segs.append((dur, 0.0, 0.0))
+        else:
+            a = float(rng.uniform(-4.5, 2.0))
+            segs.append((dur, a, 0.0))
+        t += dur
+    return segs
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fast_paths_match_the_substep_loop(seed: int) -> None:
+    """Batched and event-to-event propagation give the plain substep-by-substep loop's results."""
+    rng = np.random.default_rng(1000 + seed)
+    hist = _random_history(rng, 15.0)
+    dt = (0.1, 0.05, 0.25, 0.033, 1.0, 0.1)[seed]
+    fast, slow = population(seed), population(seed)
+
+    def loop_only(vec: np.ndarray, m: int) -> PassengerReport:
+        return slow._advance_loop(vec[0, 3:3 + m].copy(), vec[:, 3 + m:].copy())
+
+    slow._advance_batch = loop_only  # type: ignore[method-assign]
+    slow._advance_events = (  # type: ignore[method-assign]
+        lambda abar, cstar, sel, mmin: slow._advance_loop(abar, cstar))
+    events = 0
+    for s in cut(hist, dt):
+        rf, rs = fast.step(s), slow.step(s)
+        assert (rf.new_steps, rf.new_falls) == (rs.new_steps, rs.new_falls)
+        assert rf.min_margin == pytest.approx(rs.min_margin, abs=1e-9)
+        events += rs.new_steps + rs.new_falls
+    assert events >= 1
+    np.testing.assert_allclose(fast.margins, slow.margins, atol=1e-9)
+    np.testing.assert_array_equal(fast.fallen, slow.fallen)
+    np.testing.assert_array_equal(fast.stepping, slow.stepping)
+    assert (fast.total_steps, fast.total_falls) == (slow.total_steps, slow.total_falls)
