@@ -60,8 +60,9 @@ def _psd_solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     Directions in the null space of M get 0: for the least-squares objectives of the
     hierarchy every gradient lies in range(M), so any solution is a minimiser.
     """
-    c, piv, rank, _ = lapack.dpstrf(M, tol=1e-13 * (1.0 + abs(M).max()), lower=0)
-    if rank == 0:
+    tol = 1e-13 * (1.0 + abs(M).max())
+    c, piv, rank, _ = lapack.dpstrf(M, tol=tol, lower=0)
+    if rank == 0 or c[0, 0] ** 2 <= tol:  # dpstrf never tests the first pivot against tol
         return np.zeros_like(b)
     perm = piv[:rank] - 1
     U = c[:rank, :rank]
@@ -119,7 +120,11 @@ def solve_active_set(
     is_eq = lower == upper
     fin_u = np.isfinite(upper)
     fin_l = np.isfinite(lower)
-    act_tol = 10 * tol * (1.0 + np.abs(np.where(fin_u, upper, 0.0)) + np.abs(np.where(fin_l, lower, 0.0)))
+    # A hinted bound counts as active only when x0 is at it up to round-off: a looser test
+    # would hold rows at their current value instead of at their bound, and LexQP's bands are
+    # of the order of 1e-9, far above round-off.
+    bound_scale = 1.0 + np.abs(np.where(fin_u, upper, 0.0)) + np.abs(np.where(fin_l, lower, 0.0))
+    act_tol = 1e-3 * tol * bound_scale
     # Initial working set: equalities, then hinted rows active at x0, independent of the others.
     candidates: list[tuple[int, int]] = [(int(i), 0) for i in np.flatnonzero(is_eq)]
     if working_set:
@@ -165,7 +170,7 @@ def solve_active_set(
             del W[worst]
             continue
         Cp = C @ p
-        thresh = 1e-14 * (1.0 + np.abs(Cp).max())
+        thresh = 1e-14 * (1.0 + np.abs(Cp).max(initial=0.0))
         free = ~in_W
         up = free & (Cp > thresh) & fin_u
         lo = free & (Cp < -thresh) & fin_l

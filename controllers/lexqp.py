@@ -159,6 +159,16 @@ def _null_space(matrix: np.ndarray, rank_tol: float) -> tuple[np.ndarray, int]:
     return vt[rank:].T.copy(), rank
 
 
+def _vector(name: str, value: object, size: int, finite: bool = False) -> np.ndarray:
+    """``value`` as a float vector of length ``size``; NaN (or, if ``finite``, inf) rejected."""
+    vec = np.asarray(value, dtype=float)
+    if vec.shape != (size,):
+        raise ValueError(f"{name} must have shape ({size},), got {vec.shape}")
+    if np.isnan(vec).any() or (finite and not np.isfinite(vec).all()):
+        raise ValueError(f"{name} must be {'finite' if finite else 'free of NaN'}")
+    return vec
+
+
 def _violation(values: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     """Componentwise violation of lower <= values <= upper (>= 0)."""
     return np.maximum(np.maximum(lower - values, values - upper), 0.0)
@@ -272,8 +282,10 @@ class LexQP:
             else np.atleast_2d(np.asarray(ineq_matrix, float))
         )
         for name, mat in (("eq_matrix", self.E), ("ineq_matrix", self.C)):
-            if mat.shape[1] != n:
-                raise ValueError(f"{name} must have {n} columns, has {mat.shape[1]}")
+            if mat.ndim != 2 or mat.shape[1] != n:
+                raise ValueError(f"{name} must have {n} columns, has shape {mat.shape}")
+            if not np.isfinite(mat).all():
+                raise ValueError(f"{name} has non-finite entries")
         self.levels = tuple(levels)
         for level in self.levels:
             if level.matrix.shape[1] != n:
@@ -361,13 +373,24 @@ class LexQP:
         st = self.settings
         if len(level_data) != len(self.levels):
             raise ValueError(f"expected data for {len(self.levels)} levels, got {len(level_data)}")
-        e = np.zeros(0) if eq_rhs is None else np.asarray(eq_rhs, float)
-        mC = self.C.shape[0]
-        lo_h = np.full(mC, -_INF) if ineq_lower is None else np.asarray(ineq_lower, float)
-        hi_h = np.full(mC, _INF) if ineq_upper is None else np.asarray(ineq_upper, float)
-        for name, vec in (("eq_rhs", e), ("ineq_lower", lo_h), ("ineq_upper", hi_h)):
-            if np.any(np.isnan(vec)):
-                raise ValueError(f"{name} contains NaN")
+        p_eq, mC = self.E.shape[0], self.C.shape[0]
+        if eq_rhs is None and p_eq:
+            raise ValueError(f"eq_rhs is required: there are {p_eq} hard equalities")
+        e = np.zeros(0) if eq_rhs is None else _vector("eq_rhs", eq_rhs, p_eq, finite=True)
+        lo_h = (np.full(mC, -_INF) if ineq_lower is None
+                else _vector("ineq_lower", ineq_lower, mC))
+        hi_h = np.full(mC, _INF) if ineq_upper is None else _vector("ineq_upper", ineq_upper, mC)
+        checked: list[tuple[np.ndarray, np.ndarray] | np.ndarray] = []
+        for level, data in zip(self.levels, level_data, strict=True):
+            m_i = level.matrix.shape[0]
+            if level.kind == "inequality":
+                if not isinstance(data, (tuple, list)) or len(data) != 2:
+                    raise ValueError(f"level {level.name!r}: data must be (lower, upper)")
+                checked.append((_vector(f"{level.name}.lower", data[0], m_i),
+                                _vector(f"{level.name}.upper", data[1], m_i)))
+            else:
+                checked.append(_vector(f"{level.name}.target", data, m_i, finite=True))
+        level_data = checked
         # Particular point on E z = e, moved towards the initial guess within the free space.
         z = self._E_pinv @ e if e.size else np.zeros(self.n)
         if self.E.shape[0] and np.max(np.abs(self.E @ z - e), initial=0.0) > 1e-8 * (
@@ -423,7 +446,7 @@ class LexQP:
             fhi = np.concatenate(fixed_hi)
             M = level.matrix
             if level.kind == "inequality":
-                lo, hi = (np.asarray(v, float) for v in data)
+                lo, hi = data
                 viol = _violation(M @ z, lo, hi)
                 how: str = "skip"
                 iters = 0
@@ -440,7 +463,7 @@ class LexQP:
                 fixed_hi.append(hi + viol + band)
                 results.append(LevelResult(level.name, float(viol @ viol), viol, how, iters))
             else:
-                b = np.asarray(data, float)
+                b = data
                 r = M @ z - b
                 how = "skip"
                 iters = 0
