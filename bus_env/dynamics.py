@@ -82,12 +82,19 @@ class PhysicalLimits:
         top_speed: governed top speed (m/s), 50 km/h. The paper's bus is limited to 40 km/h by
             its software (v_max, Sec. I); the physical governor sits above so that a learning
             policy can overshoot v_max and be penalised for it.
+        standstill_speed: below this speed (m/s), when neither the acceleration nor the
+            commanded jerk is positive, the brakes hold the bus at rest (a real bus's standstill
+            detection works around 0.1 km/h; 1 mm/s here; an acceleration below 1 mm/s per second
+            counts as none). A plan that ends with v and a both
+            reaching 0 (the terminal constraint (6)) touches v = 0 as a double root, which
+            floating point can miss by ~1e-5 m/s, leaving the bus creeping forever.
     """
 
     max_jerk: float = 10.0
     max_traction_accel: float = 1.5
     max_brake_decel: float = 6.5
     top_speed: float = 13.89
+    standstill_speed: float = 1e-3
 
     def __post_init__(self) -> None:
         _check_fields(self)
@@ -244,6 +251,7 @@ class LongitudinalDynamics:
         self._a_lo = -limits.max_brake_decel
         self._a_hi = limits.max_traction_accel
         self._v_top = limits.top_speed
+        self._v_still = limits.standstill_speed
         self._j_max = limits.max_jerk
         self._offset = actuator.offset
         # Delay d = m dt + r, 0 <= r < dt; the queue holds commands k-m-1 .. k-1.
@@ -331,6 +339,7 @@ class LongitudinalDynamics:
             self._noise = new
         if not self._delayed:
             self._run(dt, jerk + extra, segments)
+            self._hold_at_standstill(jerk)
             return segments
         q = self._queue
         q.append(jerk)
@@ -341,7 +350,26 @@ class LongitudinalDynamics:
             self._run(dt - r, q[0] + extra, segments)
         else:
             self._run(dt, q[0] + extra, segments)
+        self._hold_at_standstill(q[0])
         return segments
+
+    def _hold_at_standstill(self, jerk: float) -> None:
+        """Brakes hold a bus that is all but stopped and not asked to move (standstill_speed).
+
+        Only a bus that would otherwise creep on for more than a period: a real deceleration
+        stops it exactly in the integration. The acceleration drops to 0 here; the next
+        step's segments start from 0, so the passengers feel that drop as the jolt it is.
+        """
+        v, a = self.speed, self.accel
+        # "Not asked to move": no positive jerk and at most a round-off-sized positive
+        # acceleration (below standstill_speed per second, e.g. a float32-rounded jerk that
+        # ends a braking ramp at +5e-4 m/s^2 instead of 0).
+        if (not self.at_rest and v <= self._v_still and a <= self._v_still / 1.0
+                and jerk <= 0.0 and (a >= 0.0 or v > -a * self.dt)):  # would creep on
+            self.speed = 0.0
+            self.accel = 0.0
+            self.at_rest = True
+            self._rest_drive = 0.0
 
     def _run(self, tau: float, j: float, segments: list[Segment]) -> None:
         """Integrate ``tau`` s of applied jerk ``j`` from the current state, splitting segments."""

@@ -202,11 +202,27 @@ class _Formulation:
             comfort_slack=comfort,
             collision_slack=collision,
             obstacle=x_obs.copy(),
-            status=sol.status,
+            status=_plan_status(sol),
             solve_time=time.perf_counter() - t0,
             policy=policy,
             levels={lv.name: lv.value for lv in sol.levels},
         )
+
+
+#: Hard constraints met within this (m, m/s, m/s^2) count as met: float32 observations resolve
+#: ~1e-5 m at 100 m, a bus standing at a stop line re-plans from states a hair past it, and the
+#: env counts a contact closer than 1 mm as no crossing (its ``contact_tolerance``).
+FEASIBILITY_TOLERANCE = 1e-3
+
+
+def _plan_status(sol: LexSolution) -> str:
+    """The plan's status: ``"infeasible"`` only for hard violations above the tolerance."""
+    if (
+        sol.status == "infeasible"
+        and np.max(sol.hard_violation, initial=0.0) <= FEASIBILITY_TOLERANCE
+    ):
+        return "optimal"
+    return sol.status
 
 
 def _finite(name: str, value: float) -> float:
@@ -228,6 +244,8 @@ class LexMPC:
         lead_brake_decel: worst-case braking of a lead vehicle (m/s^2).
         gap: distance kept to a lead vehicle (m).
         stop_margin: distance kept to static obstacles and stop lines in closed loop (m).
+        replan_tolerance: in closed loop the previous plan is followed while the measured speed
+            (m/s) and acceleration (m/s^2) stay this close to it and the world is unchanged.
         settings: numerical settings of the lexicographic solver.
     """
 
@@ -240,6 +258,7 @@ class LexMPC:
         lead_brake_decel: float = 6.0,
         gap: float = 2.0,
         stop_margin: float = 0.0,
+        replan_tolerance: float = 1e-3,
         settings: LexSettings | None = None,
     ) -> None:
         if policy not in POLICIES:
@@ -258,6 +277,10 @@ class LexMPC:
         self.env = None
         self._last_plan: Plan | None = None
         self._last_time: float | None = None
+        self._last_desired_speed = math.nan
+        self._offset = 0.0
+        self.replans = 0  # plans solved by plan_from_observation (the others were followed)
+        self.replan_tolerance = _finite("replan_tolerance", replan_tolerance)
         if env is not None:
             self._bind(env)
 
@@ -340,7 +363,7 @@ class LexMPC:
         cfg = base.config
         self.dt = float(cfg["dt"])
         self.action_scale = float(cfg["max_jerk"])
-        limits = getattr(base, "vehicle_limits", None)
+        limits = getattr(base, "limits", None)
         if limits is not None:
             self._accel_bounds = (-float(limits.max_brake_decel), float(limits.max_traction_accel))
             self._max_jerk = float(limits.max_jerk)
@@ -351,49 +374,111 @@ class LexMPC:
         i = self._index.get(name)
         return default if i is None else float(obs[i])
 
-    def plan_from_observation(self, obs: np.ndarray) -> Plan:
-        """Plan from one env observation (fields by name)."""
+    def _world_from_observation(self, obs: np.ndarray) -> dict[str, Any]:
+        """Desired speed and obstacles of one observation, as keyword arguments of plan()."""
         f = self._field
-        t = f(obs, "time")
-        T = self.params.T
-        phase = t - math.floor(t / T + 1e-9) * T
-        first = T - phase
-        if first <= 1e-6 * T:
-            first = T
         obstacle = stop = None
         lead = None
         is_person = False
         if f(obs, "obstacle_present") > 0.5:
-            d = f(obs, "obstacle_distance")
+            # Touching (or, by round-off, a hair past) an obstacle the bus stands at: 0.
+            d = max(f(obs, "obstacle_distance"), 0.0)
             if f(obs, "obstacle_is_vehicle") > 0.5:
                 lead = LeadVehicle(d, f(obs, "obstacle_speed"), f(obs, "obstacle_accel"))
             else:
                 obstacle = d - self.stop_margin
                 is_person = f(obs, "obstacle_is_person") > 0.5
         if f(obs, "stop_present") > 0.5:
-            stop = f(obs, "stop_distance") - self.stop_margin
+            stop = max(f(obs, "stop_distance"), 0.0) - self.stop_margin
+        return {
+            "desired_speed": f(obs, "desired_speed"),
+            "obstacle": obstacle,
+            "stop_line": stop,
+            "lead": lead,
+            "obstacle_is_person": is_person,
+        }
+
+    def _still_valid(
+        self, plan: Plan, elapsed: float, obs: np.ndarray, world: dict[str, Any]
+    ) -> bool:
+        """Whether the previous plan, ``elapsed`` s into it, is still the plan to follow.
+
+        True while its first interval is not over, the measured speed and acceleration are on
+        the plan, and the world (desired speed, obstacle bounds seen from the planned position)
+        is the one it was made for. Then re-planning would only add the freedom of a kink at
+        the current instant, which the lexicographic objective (it counts the boundary values
+        only) rewards by braking later and weaker than planned: the executed profile would
+        become a first-order lag of the plan instead of the plan.
+        """
+        if not 0.0 < elapsed < plan.times[1] - 1e-6:
+            return False
+        if abs(world["desired_speed"] - self._last_desired_speed) > 1e-6:
+            return False
+        x, v, a = plan.state_at(elapsed)
+        tol = self.replan_tolerance
+        if abs(self._field(obs, "speed") - v) > tol or abs(self._field(obs, "accel") - a) > tol:
+            return False
+        policy = self.policy
+        if policy == "by_kind":
+            policy = "at_all_cost" if world["obstacle_is_person"] else "strict"
+        if policy != plan.policy:
+            return False
+        times = np.concatenate([[0.0], plan.times[1:] - elapsed])
+        bound = (
+            self.obstacle_bounds(times, world["obstacle"], world["stop_line"], world["lead"]) + x
+        )
+        same_inf = np.isinf(bound) == np.isinf(plan.obstacle)
+        if not np.all(same_inf):
+            return False
+        finite = np.isfinite(bound)
+        return bool(np.all(np.abs(bound[finite] - plan.obstacle[finite]) <= 100 * tol))
+
+    @property
+    def last_plan(self) -> Plan | None:
+        """The plan the last :meth:`predict` followed."""
+        return self._last_plan
+
+    def plan_from_observation(self, obs: np.ndarray) -> Plan:
+        """The plan to follow at this observation (fields by name): the previous one while it
+        is still valid (:meth:`_still_valid`), else a new one on the absolute 1 s grid."""
+        t = self._field(obs, "time")
+        world = self._world_from_observation(obs)
+        plan = self._last_plan
+        if plan is not None and self._last_time is not None:
+            elapsed = t - self._last_time
+            if self._still_valid(plan, elapsed, obs, world):
+                self._offset = elapsed
+                return plan
+        T = self.params.T
+        phase = t - math.floor(t / T + 1e-9) * T
+        first = T - phase
+        if first <= 1e-6 * T:
+            first = T
         guess = None
         intervals = interval_grid(T, self.params.N, first)
-        if self._last_plan is not None and self._last_time is not None:
+        if plan is not None and self._last_time is not None:
             times = np.cumsum(intervals)[:-1] + (t - self._last_time)
-            guess = self._last_plan.shifted_guess(times)
+            guess = plan.shifted_guess(times)
         plan = self.plan(
-            f(obs, "speed"),
-            f(obs, "accel"),
-            f(obs, "desired_speed"),
-            obstacle,
-            stop_line=stop,
-            lead=lead,
-            obstacle_is_person=is_person,
+            self._field(obs, "speed"),
+            self._field(obs, "accel"),
             first_interval=first,
             initial_guess=guess,
+            **world,
         )
-        self._last_plan, self._last_time = plan, t
+        self._last_plan, self._last_time, self._offset = plan, t, 0.0
+        self._last_desired_speed = world["desired_speed"]
+        self.replans += 1
         return plan
 
-    def action_from_plan(self, plan: Plan) -> np.ndarray:
-        """Normalised jerk that makes the acceleration follow the plan over one period."""
-        jerk = (float(plan.accel_at(self.dt)) - plan.accel[0]) / self.dt
+    def action_from_plan(self, plan: Plan, accel: float | None = None) -> np.ndarray:
+        """Normalised jerk that brings the acceleration onto the plan one period later.
+
+        ``accel`` is the measured acceleration (default: the plan's at the current offset).
+        """
+        start = self._offset
+        a_now = float(plan.accel_at(start)) if accel is None else accel
+        jerk = (float(plan.accel_at(start + self.dt)) - a_now) / self.dt
         return np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)], dtype=np.float32)
 
     def predict(
@@ -412,10 +497,16 @@ class LexMPC:
         if obs.ndim == 2:
             if obs.shape[0] != 1:
                 raise ValueError("LexMPC.predict handles one env at a time (batch of 1)")
-            return self.action_from_plan(self.plan_from_observation(obs[0]))[None, :], state
-        return self.action_from_plan(self.plan_from_observation(obs)), state
+            obs = obs[0]
+            action = self.action_from_plan(
+                self.plan_from_observation(obs), self._field(obs, "accel")
+            )
+            return action[None, :], state
+        plan = self.plan_from_observation(obs)
+        return self.action_from_plan(plan, self._field(obs, "accel")), state
 
     def reset(self) -> None:
         """Forget the previous plan (call at episode start)."""
         self._last_plan = None
         self._last_time = None
+        self._offset = 0.0
