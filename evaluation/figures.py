@@ -5,7 +5,9 @@
 writes ``paper-fig2.png`` ... ``paper-fig6.png``: position, speed and acceleration against time,
 as in the paper, with the open-loop plan at t = 0 (dashed) and the closed-loop trajectory of the
 env driven by the same controller (solid). Figs. 2-5 use LexMPC ((3), (3)+(7), (8), (10));
-Fig. 6 uses the weighted QP (11).
+Fig. 6 uses the weighted QP (11). Then ``paper-fig8.png`` (the step-in regions I-V at
+11.11 m/s) and ``paper-fig9.png`` (defensive driving past two pedestrians, closed loop), from
+:mod:`evaluation.figures_defensive`.
 """
 
 from __future__ import annotations
@@ -145,6 +147,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="skip the closed-loop runs")
     args = parser.parse_args(argv)
     paper_figures(args.out, closed=not args.open_loop_only)
+    from evaluation.figures_defensive import defensive_figures
+
+    for path in defensive_figures(args.out):
+        print(f"wrote {path}")
     return 0
 
 

@@ -5,6 +5,10 @@ Subcommands (others add theirs with :func:`build_parser`'s ``subparsers``):
 * ``env``: steps per second of ``BusDecel-v0`` (default config, passengers on) and of
   gymnasium's ``MountainCarContinuous-v0``, both through ``gym.make`` in the same process with
   actions drawn beforehand (so the action sampler is not what is timed), and their ratio.
+* ``shield``: steps per second of ``BusDecel-v0`` wrapped in ``controllers.shield.MPCShield``
+  (mode "project", a_max hard) driven by a uniformly random policy, for the default config
+  (passengers on) and for the random-obstacle benchmark config; also the intervention rate and
+  how often the LexQP had to be solved. Target: >= 1,000 steps/s.
 """
 
 from __future__ import annotations
@@ -62,6 +66,56 @@ def run_env(args: argparse.Namespace) -> dict[str, float]:
     return result
 
 
+def shielded_steps_per_second(steps: int, seed: int = 0, repeats: int = 3,
+                              config: dict[str, Any] | None = None) -> dict[str, float]:
+    """Best of ``repeats`` timings of ``steps`` random actions through MPCShield(gym.make(...)).
+
+    The shield's caches (one LexQP per grid structure) are warm after the first repeat, as in
+    training; every repeat resets the env with a new seed.
+    """
+    from controllers.shield import MPCShield
+
+    env = MPCShield(gym.make("bus_env:BusDecel-v0", config=config or {}))
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(-1.0, 1.0, size=(steps, 1)).astype(np.float32)
+    best = 0.0
+    active = solves = 0
+    for r in range(repeats):
+        env.reset(seed=seed + r)
+        i0, s0 = env.interventions, env.lexqp_solves
+        t0 = time.perf_counter()
+        for a in actions:
+            _, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                env.reset()
+        elapsed = time.perf_counter() - t0
+        if steps / elapsed > best:
+            best = steps / elapsed
+            active, solves = env.interventions - i0, env.lexqp_solves - s0
+    env.close()
+    return {"steps_per_s": best, "intervention_rate": active / steps,
+            "lexqp_rate": solves / steps}
+
+
+def run_shield(args: argparse.Namespace) -> dict[str, dict[str, float]]:
+    from controllers.shield import BENCH_CONFIG
+
+    result = {
+        "default": shielded_steps_per_second(args.steps, args.seed, args.repeats),
+        "random_obstacles": shielded_steps_per_second(args.steps, args.seed, args.repeats,
+                                                      dict(BENCH_CONFIG)),
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for name, r in result.items():
+            print(f"MPCShield(BusDecel-v0), random policy, {name + ' config:':24s} "
+                  f"{r['steps_per_s']:8,.0f} steps/s (target >= 1,000); shield active "
+                  f"{r['intervention_rate'] * 100:.1f} % of steps, LexQP solved "
+                  f"{r['lexqp_rate'] * 100:.1f} %")
+    return result
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, Any]:
     parser = argparse.ArgumentParser(prog="python -m evaluation.perf",
                                      description="Performance benchmarks of lexbus.")
@@ -73,6 +127,13 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run_env)
+    q = sub.add_parser("shield", help="shielded env steps/s with a random policy",
+                       description=shielded_steps_per_second.__doc__)
+    q.add_argument("--steps", type=int, default=5_000, help="steps per timing (default 5000)")
+    q.add_argument("--repeats", type=int, default=3, help="timings, best kept (default 3)")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=run_shield)
     return parser, sub
 
 

@@ -1,0 +1,742 @@
+"""The lexicographic MPC as a safety shield around any policy (DESIGN.md §3, issue 4).
+
+:class:`MPCShield` is a :class:`gymnasium.Wrapper` of ``BusDecel-v0``. Any policy (an RL agent, a
+baseline, a uniformly random policy) drives; at every control period the shield asks one
+question: *after this action for one control period dt, does a continuation still exist that
+(1) avoids the collision and (2) respects the passenger-safety limit a_max?* It answers it with
+the lexicographic machinery of :mod:`controllers.lexqp`, on the acceleration parameterisation
+(15)/(16) of :mod:`controllers.motion`:
+
+=========== ===================================================================================
+hard        0 <= v <= v_max at every boundary and mid-interval (5); the physical limits of the bus
+            (|jerk| <= max_jerk on every interval, -max_brake <= a <= max_traction); terminal stop
+            v_K = a_K = 0 (6); |a| <= a_max (Sec. IV) unless ``safety`` is "last_resort" / "off"
+level 1     collision: x_k <= x_obs,k + w_k, minimise sum w^2 (as in (10))
+level 2     passenger safety |a_k| <= a_max + s_k (only with ``safety="last_resort"``, as in (8))
+level 3     comfort |a_k| <= a_c + s_k (only with ``comfort=True``, as in (4)/(8))
+level 4     the policy's own action: a_1 = a_0 + jerk_policy * dt (an equality task)
+=========== ===================================================================================
+
+The first interval is exactly one control period; after it the grid is aligned to absolute time
+(intervals ``[dt, tau - dt (if > 0), T, ..., T]``, N full intervals), so the continuation found at
+the previous step, shifted by dt, stays representable: recursive feasibility of the terminal
+constraint (Sec. II). The executed jerk in mode ``"project"`` is the solution's (a_1 - a_0)/dt,
+the closest action in jerk that keeps a safe continuation (a minimally invasive safety filter);
+in mode ``"override"`` it is the policy's action if that is safe and a reference
+``LexMPC("strict")``'s action otherwise (classic shielding).
+
+Speed. The question is a tiny LP/QP, but a cold LexQP solve costs milliseconds. Most of the time
+the answer is "yes" and a *certificate* suffices: the previous continuation at the same absolute
+grid times, with a_1 replaced by the policy's and a few cheap repairs of the terminal speed
+(v_K = 0), is checked against every hard row and every inequality level with one matrix
+product. If some candidate satisfies all of them, it is feasible with zero violation on every
+inequality level and a_1 equal to the policy's, so it *is* a lexicographic optimum (every level at
+its minimum 0) and the LexQP would return the same a_1: no intervention, no solve. Otherwise the
+cached LexQP of that grid structure is solved, warm-started with the previous continuation
+(feasible and collision-free by recursive feasibility, so its levels are skipped and only the
+policy level needs a QP), or from scratch when no continuation exists yet.
+
+Obstacles come from the observation fields by name: a static object or person at
+``obstacle_distance``, the next stop line (red light, bus stop, terminal) at ``stop_distance``
+(``stop_lines=True``), and a lead vehicle bounded by its rear position under a worst-case braking
+assumption (:func:`controllers.mpc.lead_vehicle_bound`, braking at ``lead_brake_decel`` from now
+on). The ego state (time, speed, acceleration) is read from the env's ``info`` (float64) rather
+than from the float32 observation, so the previous continuation stays feasible to round-off.
+The model assumes the ideal actuator (no delay or offset, Sec. VI).
+
+``info`` gains ``shield_active`` (the executed action differs from the policy's),
+``policy_action``, ``executed_action`` (store this one in an off-policy replay buffer),
+``shield_correction`` (executed - policy, normalised action units), ``shield_solve``
+(``"certificate"`` or ``"lexqp"``), ``shield_collision_violation`` (sum w^2 of the best
+continuation, m^2; > 0 means a collision is unavoidable within the enforced limits) and
+``shield_status``. ``intervention_penalty`` is subtracted from the reward when the shield acts.
+
+    python -m controllers.shield --episodes 300     # the benchmark of issue 4 (both rates)
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+
+from bus_env.params import BusParams
+from controllers.lexqp import Level, LexQP, LexSettings
+from controllers.motion import AffineMotion
+from controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
+
+MODES = ("project", "override")
+SAFETY_OPTIONS = ("hard", "last_resort", "off")
+
+_INF = math.inf
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """What the shield enforces and how (all validated; a bad key or value is a ValueError).
+
+    Attributes:
+        mode: ``"project"`` (closest safe jerk) or ``"override"`` (reference MPC's action when
+            the policy's is unsafe).
+        safety: the passenger-safety limit a_max (Sec. IV): ``"hard"`` (never exceeded, as in
+            (10)), ``"last_resort"`` (a level after collision avoidance: exceeded only when a
+            collision could not be avoided otherwise, as in (8)) or ``"off"`` (collision only).
+        comfort: also keep |a| <= a_c (4) when possible (a level after safety).
+        stop_lines: treat the next stop line (red/amber light, bus stop, terminal) as an obstacle.
+        speed_limit: enforce v <= v_max (5) as a hard constraint (v >= 0 always is).
+        intervention_penalty: subtracted from the reward at every step the shield acts.
+        lead_brake_decel: worst-case braking of a lead vehicle (m/s^2), as LexMPC's.
+        gap: distance kept to a lead vehicle (m).
+        distance_margin: distance kept to static obstacles and stop lines (m).
+        accel_margin: a_max is enforced as a_max - accel_margin (m/s^2), so that round-off never
+            shows as a safety excess in the env.
+        tolerance: the policy's action counts as kept when a_1 differs by at most this (m/s^2);
+            also the feasibility tolerance of the certificate and LexQP's skip tolerance.
+    """
+
+    mode: str = "project"
+    safety: str = "hard"
+    comfort: bool = False
+    stop_lines: bool = True
+    speed_limit: bool = True
+    intervention_penalty: float = 0.0
+    lead_brake_decel: float = 6.0
+    gap: float = 2.0
+    distance_margin: float = 0.0
+    accel_margin: float = 1e-4
+    tolerance: float = 2e-5
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"shield config 'mode' must be one of {MODES}, got {self.mode!r}")
+        if self.safety not in SAFETY_OPTIONS:
+            raise ValueError(f"shield config 'safety' must be one of {SAFETY_OPTIONS}, "
+                             f"got {self.safety!r}")
+        for name in ("comfort", "stop_lines", "speed_limit"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"shield config '{name}' must be a bool, "
+                                 f"got {getattr(self, name)!r}")
+        for name, positive in (("intervention_penalty", False), ("lead_brake_decel", True),
+                               ("gap", False), ("distance_margin", False),
+                               ("accel_margin", False), ("tolerance", True)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"shield config '{name}' must be a number, got {value!r}")
+            if not math.isfinite(value) or value < 0 or (positive and value == 0):
+                raise ValueError(f"shield config '{name}' must be finite and "
+                                 f"{'> 0' if positive else '>= 0'}, got {value!r}")
+            object.__setattr__(self, name, float(value))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | None) -> ShieldConfig:
+        """A config from a dict of its fields; unknown keys are a ValueError naming them."""
+        data = dict(data or {})
+        known = {f.name for f in fields(cls)}
+        for key in data:
+            if key not in known:
+                raise ValueError(f"unknown shield config key {key!r}; valid: "
+                                 f"{', '.join(sorted(known))}")
+        return cls(**data)
+
+
+def continuation_grid(t: float, dt: float, T: float, N: int) -> np.ndarray:
+    """Intervals of the continuation at absolute time ``t`` (s): ``[dt, g - t - dt, T * N]``.
+
+    ``g`` is the first point of the absolute 1 s grid (multiples of T) after ``t + dt``; the short
+    interval is left out when ``t + dt`` is on the grid (within 1e-6 T).
+    """
+    t1 = t + dt
+    phase = t1 - math.floor(t1 / T) * T
+    rest = T - phase
+    tol = 1e-6 * T
+    if rest <= tol or rest >= T - tol:
+        return np.concatenate([[dt], np.full(N, float(T))])
+    return np.concatenate([[dt, rest], np.full(N, float(T))])
+
+
+class ContinuationProblem:
+    """The shield's lexicographic problem on one grid structure (matrices built once).
+
+    Variables u = (a_1 .. a_{K-1}) (m/s^2), a_1 at the end of the first control period.
+
+    Args:
+        intervals: h_0 = dt, then the grid (s).
+        params: the bus constants (a_c, a_max, v_max).
+        config: what to enforce.
+        max_jerk: |jerk| bound (m/s^3); accel_bounds: physical (min, max) acceleration (m/s^2).
+    """
+
+    def __init__(self, intervals: np.ndarray, params: BusParams, config: ShieldConfig,
+                 max_jerk: float, accel_bounds: tuple[float, float]) -> None:
+        self.motion = m = AffineMotion.build(intervals)
+        self.intervals = m.intervals
+        self.times = m.times
+        K = m.K
+        n = K - 1
+        self.K, self.n = K, n
+        X, Xv, Xa = m.position
+        V, Vv, Va = m.speed
+        Vm, Vmv, Vma = m.mid_speed
+        Aq, Av, Aa = m.accel
+        self.eq_row = V[K].copy()
+        self.eq_v, self.eq_a = float(Vv[K]), float(Va[K])
+        vmax = params.max_speed if config.speed_limit else _INF
+        a_lo, a_hi = accel_bounds
+        a_max = params.safety_accel - config.accel_margin
+        if config.safety == "hard":
+            a_lo, a_hi = max(a_lo, -a_max), min(a_hi, a_max)
+        D = Aq[1:] - Aq[:-1]
+        Da = Aa[1:] - Aa[:-1]
+        jh = max_jerk * m.intervals
+        # Hard rows with their affine constants (q_v, q_a) and state-independent bounds.
+        hard = [
+            (V[1:K], Vv[1:K], Va[1:K], np.zeros(n), np.full(n, vmax)),
+            (Vm, Vmv, Vma, np.zeros(K), np.full(K, vmax)),
+            (D, np.zeros(K), Da, -jh, jh),
+            (Aq[1:K], Av[1:K], Aa[1:K], np.full(n, a_lo), np.full(n, a_hi)),
+        ]
+        self.C = np.vstack([h[0] for h in hard])
+        self.C_v = np.concatenate([h[1] for h in hard])
+        self.C_a = np.concatenate([h[2] for h in hard])
+        self.C_lo = np.concatenate([h[3] for h in hard])
+        self.C_hi = np.concatenate([h[4] for h in hard])
+        levels = [Level("collision", X[1:], "inequality")]
+        self.X_v, self.X_a = Xv[1:], Xa[1:]
+        box: list[tuple[str, float]] = []
+        if config.safety == "last_resort":
+            box.append(("safety", a_max))
+        if config.comfort:
+            box.append(("comfort", params.comfort_accel))
+        for name, _ in box:
+            levels.append(Level(name, Aq[1:K], "inequality"))
+        self.box = box
+        policy_row = np.zeros((1, n))
+        policy_row[0, 0] = 1.0
+        levels.append(Level("policy", policy_row, "equality"))
+        self.levels = levels
+        settings = LexSettings(skip_tol=config.tolerance * 1e-3, accept_tol=config.tolerance)
+        self.solver = LexQP(n, eq_matrix=self.eq_row[None, :], ineq_matrix=self.C,
+                            levels=levels, settings=settings)
+        self.tol = config.tolerance
+        box_lim = min((lim for _, lim in box), default=_INF)
+        self.cand_lo, self.cand_hi = max(a_lo, -box_lim), min(a_hi, box_lim)
+        self._build_stops()
+        # The certificate's rows as one stack G2 u <= ub0 - ubv v0 - uba a0 (+ x_obs on the
+        # collision rows): hard rows both sides, collision, box levels both sides, v_K = 0.
+        tol = config.tolerance
+        nh = self.C.shape[0]
+        box_rows = [Aq[1:K] for _ in box]
+        box_lim_v = np.concatenate([np.full(n, lim) for _, lim in box]) if box else np.zeros(0)
+        Ab = np.vstack(box_rows) if box else np.zeros((0, n))
+        Abv = np.concatenate([Av[1:K] for _ in box]) if box else np.zeros(0)
+        Aba = np.concatenate([Aa[1:K] for _ in box]) if box else np.zeros(0)
+        Erow = self.eq_row[None, :]
+        self._G2 = np.vstack([self.C, -self.C, X[1:], Ab, -Ab, Erow, -Erow])
+        self._ub0 = np.concatenate([self.C_hi, -self.C_lo, np.zeros(K), box_lim_v, box_lim_v,
+                                    [0.0], [0.0]]) + tol
+        self._ubv = np.concatenate([self.C_v, -self.C_v, Xv[1:], Abv, -Abv,
+                                    [self.eq_v], [-self.eq_v]])
+        self._uba = np.concatenate([self.C_a, -self.C_a, Xa[1:], Aba, -Aba,
+                                    [self.eq_a], [-self.eq_a]])
+        self._coll = slice(2 * nh, 2 * nh + K)
+
+    def _build_stops(self) -> None:
+        """The stopping family u = a_1 p + b s: the acceleration goes from a_1 (held for
+        ``hold`` of the next boundary: p = e_1 + hold e_2) to a constant -b until the bus stops at
+        boundary k_s, then 0; b is fixed by v_K = 0 (linear in b). Columns for every k_s and
+        hold in {0, 1/2, 1}, latest (gentlest) stops first."""
+        n, K = self.n, self.K
+        P, S = [], []
+        for ks in range(K, 1, -1):
+            for hold in (0.0, 0.5, 1.0):
+                if hold > 0.0 and n < 2:
+                    continue
+                p = np.zeros(n)
+                p[0] = 1.0
+                sv = np.zeros(n)
+                first = 1
+                if hold > 0.0:
+                    p[1] = hold
+                    sv[1] = -(1.0 - hold)
+                    first = 2
+                sv[first:ks - 1] = -1.0
+                if not np.any(sv):
+                    continue
+                P.append(p)
+                S.append(sv)
+        self._P = np.array(P).T
+        self._S = np.array(S).T
+        self._cP = self.eq_row @ self._P
+        self._cS = self.eq_row @ self._S
+
+    def stop_candidates(self, target: float, v0: float, a0: float) -> np.ndarray:
+        """The stopping family's columns (n, J) for a_1 = ``target`` (see _build_stops)."""
+        const = self.eq_v * v0 + self.eq_a * a0
+        b = -(self._cP * target + const) / self._cS
+        return self._P * target + self._S * b
+
+    def bounds(self, v0: float, a0: float, x_obs: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Any]]:
+        """(eq_rhs, hard lower, hard upper, level data) for the state (v0, a0) and x_obs,k."""
+        c = self.C_v * v0 + self.C_a * a0
+        e = np.array([-(self.eq_v * v0 + self.eq_a * a0)])
+        data: list[Any] = [(np.full(self.K, -_INF), x_obs - (self.X_v * v0 + self.X_a * a0))]
+        n = self.n
+        for _, lim in self.box:
+            data.append((np.full(n, -lim), np.full(n, lim)))
+        data.append(None)  # policy target, filled in by the caller
+        return e, self.C_lo - c, self.C_hi - c, data
+
+    def certify(self, cands: np.ndarray, v0: float, a0: float, x_obs: np.ndarray
+                ) -> int:
+        """Index of the first candidate column (n, J) meeting every hard row, every inequality
+        level exactly (within ``tolerance``) and v_K = 0; -1 if none. One matrix product."""
+        ub = self._ub0 - (self._ubv * v0 + self._uba * a0)
+        ub[self._coll] += x_obs
+        ok = np.all(self._G2 @ cands <= ub[:, None], axis=0)
+        idx = np.flatnonzero(ok)
+        return int(idx[0]) if idx.size else -1
+
+    def candidates(self, shifted: np.ndarray, target: float, v0: float, a0: float
+                   ) -> np.ndarray:
+        """Cheap continuations with a_1 = ``target``: the shifted previous continuation with
+        its first one or two accelerations moved by the same amount, then the terminal speed
+        v_K = 0 restored by the closest change (in the Euclidean norm, within the acceleration
+        bounds: water-filling) of the accelerations on a window of boundaries (the part of the
+        plan still moving, the whole horizon, the next few boundaries). Columns of an (n, J)
+        array."""
+        n = self.n
+        c = self.eq_row
+        const = self.eq_v * v0 + self.eq_a * a0
+        lo, hi = self.cand_lo, self.cand_hi
+        nz = np.flatnonzero(np.abs(shifted) > 1e-12)
+        last = int(nz[-1]) if nz.size else 0
+        cols = []
+        delta = target - shifted[0]
+        for m in (1, 2):
+            if m >= n:
+                break
+            base = shifted.copy()
+            base[:m] += delta
+            np.clip(base, lo, hi, out=base)
+            base[0] = target
+            end = max(last, m)
+            for w0, w1 in ((m, end), (m, n - 1), (m, min(m + 2, n - 1)),
+                           (m, min(end + 2, n - 1))):
+                u = base.copy()
+                for _ in range(4):
+                    r = float(c @ u) + const
+                    if abs(r) <= 1e-13:
+                        break
+                    seg = u[w0:w1 + 1]
+                    free = seg > lo + 1e-12 if r > 0 else seg < hi - 1e-12
+                    s = float(c[w0:w1 + 1] @ free)
+                    if s <= 0.0:
+                        break
+                    seg -= (r / s) * free
+                    np.clip(seg, lo, hi, out=seg)
+                cols.append(u)
+        return np.array(cols).T if cols else np.zeros((n, 0))
+
+
+@dataclass
+class _Continuation:
+    """The continuation the shield committed to: absolute boundary times and accelerations."""
+
+    times: np.ndarray
+    accel: np.ndarray
+
+    def at(self, t: np.ndarray) -> np.ndarray:
+        return np.interp(t, self.times, self.accel, right=0.0)
+
+
+class MPCShield(gym.Wrapper):
+    """Let any policy drive ``BusDecel-v0`` and change its action only when needed (Sec. IV).
+
+    Args:
+        env: the env (``gym.make("bus_env:BusDecel-v0", ...)``, possibly wrapped).
+        mode: ``"project"`` or ``"override"`` (see :class:`ShieldConfig`).
+        params: the bus constants (default: the env's).
+        config: a :class:`ShieldConfig` or a dict of its fields; keyword overrides win.
+        **overrides: fields of :class:`ShieldConfig`.
+    """
+
+    def __init__(self, env: gym.Env, mode: str = "project", params: BusParams | None = None,
+                 config: ShieldConfig | Mapping[str, Any] | None = None,
+                 **overrides: Any) -> None:
+        super().__init__(env)
+        if isinstance(config, ShieldConfig):
+            cfg = replace(config, mode=mode, **overrides) if (overrides or mode != config.mode) \
+                else config
+        else:
+            data = dict(config or {})
+            data.setdefault("mode", mode)
+            if mode != "project":
+                data["mode"] = mode
+            data.update(overrides)
+            cfg = ShieldConfig.from_dict(data)
+        self.config = cfg
+        base = env.unwrapped
+        for attr in ("observation_fields", "config", "limits", "params"):
+            if not hasattr(base, attr):
+                raise ValueError(f"MPCShield needs a BusDecel-v0 env (missing {attr!r})")
+        self.params = params or base.params
+        self._index = {name: i for i, name in enumerate(base.observation_fields)}
+        self.dt = float(base.config["dt"])
+        if self.dt > self.params.T:
+            raise ValueError(f"MPCShield needs dt <= T, got dt={self.dt} > T={self.params.T}")
+        self.action_scale = float(base.config["max_jerk"])
+        lim = base.limits
+        self.max_jerk = min(self.action_scale, float(lim.max_jerk))
+        self._phys_jerk = float(lim.max_jerk)
+        self.accel_bounds = (-float(lim.max_brake_decel), float(lim.max_traction_accel))
+        a_lim = _INF
+        if cfg.safety == "hard":
+            a_lim = self.params.safety_accel - cfg.accel_margin
+        if cfg.comfort:
+            a_lim = min(a_lim, self.params.comfort_accel)
+        self._stop_accel_limit = a_lim
+        self._problems: dict[tuple[float, ...], ContinuationProblem] = {}
+        self._reference: LexMPC | None = None
+        if cfg.mode == "override":
+            self._reference = LexMPC("strict", params=self.params, env=env,
+                                     lead_brake_decel=cfg.lead_brake_decel, gap=cfg.gap,
+                                     stop_margin=cfg.distance_margin)
+        self._obs: np.ndarray | None = None
+        self._t = self._v = self._a = 0.0
+        self._cont: _Continuation | None = None
+        self.interventions = 0
+        self.steps = 0
+        self.lexqp_solves = 0
+
+    # ------------------------------------------------------------------ internals
+    def problem(self, intervals: np.ndarray) -> ContinuationProblem:
+        """The cached problem of a grid structure."""
+        key = tuple(np.round(intervals, 9))
+        p = self._problems.get(key)
+        if p is None:
+            p = ContinuationProblem(intervals, self.params, self.config, self.max_jerk,
+                                    self.accel_bounds)
+            self._problems[key] = p
+        return p
+
+    def _f(self, name: str) -> float:
+        assert self._obs is not None
+        return float(self._obs[self._index[name]])
+
+    def obstacle_bounds(self, times: np.ndarray) -> np.ndarray:
+        """Bound x_obs,k on the bus front at t_1..t_K (relative, m) from the observation."""
+        cfg = self.config
+        bound = np.full(len(times) - 1, _INF)
+        f = self._f
+        if f("obstacle_present") > 0.5:
+            d = f("obstacle_distance")
+            if f("obstacle_is_vehicle") > 0.5:
+                lead = LeadVehicle(d, f("obstacle_speed"), f("obstacle_accel"))
+                bound = np.minimum(bound, lead_vehicle_bound(lead, times[1:],
+                                                             cfg.lead_brake_decel, cfg.gap))
+            else:
+                bound[:] = d - cfg.distance_margin
+        if cfg.stop_lines and f("stop_present") > 0.5:
+            # a bus already (within tolerance) past its stop line, dwelling, stays where it is
+            stop = max(f("stop_distance") - cfg.distance_margin, 0.0)
+            bound = np.minimum(bound, stop)
+        return bound
+
+    def policy_target(self, action: Any) -> tuple[float, float, np.ndarray]:
+        """(policy jerk m/s^3, effective a_1 m/s^2, the action as float32 array (1,))."""
+        act = np.asarray(action, dtype=np.float32).reshape(-1)
+        if act.size != 1 or not np.isfinite(act[0]):
+            raise ValueError(f"action must hold exactly one finite number, got {action!r}")
+        u = float(np.clip(act[0], -1.0, 1.0))
+        jerk = u * self.action_scale
+        je = min(max(jerk, -self._phys_jerk), self._phys_jerk)
+        a1 = self._a + je * self.dt
+        lo, hi = self.accel_bounds
+        a1 = min(max(a1, lo), hi)
+        if self._v <= 0.0 and self._a <= 0.0 and a1 < 0.0:
+            a1 = 0.0  # at rest a braking command keeps the bus at rest (bus_env.dynamics)
+        return jerk, a1, act
+
+    def stops_within_period(self, jerk: float, x_obs: np.ndarray) -> bool:
+        """True when the policy's non-positive ``jerk`` (m/s^3) brings the moving bus to rest
+        within the control period, safely: the env then holds it at rest (a = 0,
+        bus_env.dynamics), short of every obstacle bound and within the enforced acceleration
+        limits. The affine model (which would let the speed go negative) cannot represent that;
+        it is certified here."""
+        v0, a0, dt = self._v, self._a, self.dt
+        if v0 <= 0.0 or jerk > 0.0:
+            return False  # a positive jerk restarts the bus in the same period (bus_env.dynamics)
+        j = max(jerk, -self._phys_jerk)
+        # first positive root of v0 + a0 t + j t^2 / 2 = 0 (j <= 0, v0 > 0: exactly one)
+        if j == 0.0:
+            if a0 >= 0.0:
+                return False
+            tau = -v0 / a0
+        else:
+            tau = (-a0 - math.sqrt(a0 * a0 - 2.0 * j * v0)) / j
+        if tau > dt:
+            return False
+        a_stop = a0 + j * tau
+        limit = self._stop_accel_limit
+        if max(abs(a0), abs(a_stop)) > limit or a_stop < self.accel_bounds[0]:
+            return False
+        x_stop = v0 * tau + 0.5 * a0 * tau * tau + j * tau ** 3 / 6.0
+        return bool(x_stop <= float(np.min(x_obs)) + self.config.tolerance)
+
+    def decide(self, action: Any) -> dict[str, Any]:
+        """The shield's decision for ``action`` in the current state (no env step)."""
+        action_jerk, target, act = self.policy_target(action)
+        t, v0, a0, dt = self._t, self._v, self._a, self.dt
+        prob = self.problem(continuation_grid(t, dt, self.params.T, self.params.N))
+        x_obs = self.obstacle_bounds(prob.times)
+        abs_times = t + prob.times
+        shifted = self._cont.at(abs_times[1:-1]) if self._cont is not None else None
+        how = "certificate"
+        collision = 0.0
+        status = "optimal"
+        u = None
+        stop = self.stops_within_period(action_jerk, x_obs)
+        if stop:
+            how = "stop"
+            u = np.zeros(prob.n)
+            u[0] = target
+        else:
+            cands = prob.stop_candidates(target, v0, a0)
+            j = prob.certify(cands, v0, a0, x_obs)
+            if j < 0 and shifted is not None:
+                cands = prob.candidates(shifted, target, v0, a0)
+                j = prob.certify(cands, v0, a0, x_obs)
+            if j >= 0:
+                u = cands[:, j]
+        if u is None and v0 <= 0.0 and a0 == 0.0 and float(np.min(x_obs)) <= self.config.tolerance:
+            # at rest on the bound (a stop line, an obstacle just ahead): standing still is the
+            # only continuation (every x_k <= ~0 with v >= 0), so it is the LexQP's answer
+            how = "at_rest"
+            u = np.zeros(prob.n)
+        if u is None:
+            how = "lexqp"
+            self.lexqp_solves += 1
+            e, lo, hi, data = prob.bounds(v0, a0, x_obs)
+            data[-1] = np.array([target])
+            sol = prob.solver.solve(e, lo, hi, data, initial_guess=shifted)
+            u = sol.z
+            collision = sol.value("collision")
+            status = sol.status
+        active = abs(float(u[0]) - target) > self.config.tolerance
+        executed = act
+        if active:
+            if self._reference is not None:
+                assert self._obs is not None
+                executed, _ = self._reference.predict(self._obs)
+                executed = np.asarray(executed, dtype=np.float32).reshape(1)
+            else:
+                jerk = (float(u[0]) - a0) / dt
+                executed = np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)],
+                                    dtype=np.float32)
+        if stop:
+            cont = _Continuation(abs_times, np.concatenate([[a0], np.zeros(prob.K)]))
+        elif active and self._reference is not None:
+            cont = None  # the reference MPC's plan is its own; re-plan from scratch next step
+        else:
+            cont = _Continuation(abs_times, np.concatenate([[a0], u, [0.0]]))
+        return {"active": active, "executed": executed, "policy": act, "how": how,
+                "collision": collision, "status": status, "continuation": cont}
+
+    def _read_state(self, obs: np.ndarray, info: Mapping[str, Any]) -> None:
+        self._obs = np.asarray(obs)
+        self._t = float(info.get("time", self._f("time")))
+        self._v = float(info.get("speed", self._f("speed")))
+        self._a = float(info.get("accel", self._f("accel")))
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._read_state(obs, info)
+        self._cont = None
+        if self._reference is not None:
+            self._reference.reset()
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        d = self.decide(action)
+        obs, reward, terminated, truncated, info = self.env.step(d["executed"])
+        self._cont = d["continuation"]
+        self._read_state(obs, info)
+        self.steps += 1
+        active = d["active"]
+        if active:
+            self.interventions += 1
+            reward = float(reward) - self.config.intervention_penalty
+        info["shield_active"] = active
+        info["policy_action"] = d["policy"]
+        info["executed_action"] = d["executed"]
+        info["shield_correction"] = float(d["executed"][0] - d["policy"][0])
+        info["shield_solve"] = d["how"]
+        info["shield_collision_violation"] = d["collision"]
+        info["shield_status"] = d["status"]
+        return obs, reward, terminated, truncated, info
+
+
+# ---------------------------------------------------------------------------- benchmark
+#: Random-obstacle episodes: only sudden static obstacles (Secs. III-IV), frequent.
+BENCH_CONFIG: dict[str, Any] = {
+    "obstacles": {"rate": 0.1, "distance": [10.0, 90.0], "clear_time": [5.0, 15.0]},
+    "lead_vehicles": {"probability": 0.0},
+    "lights": {"per_km": 0.0},
+    "pedestrians": {"per_km": 0.0},
+    "bus_stops": {"per_km": 0.0},
+    "passengers": None,
+    "route_length": 300.0,
+    "time_limit": 60.0,
+}
+
+
+@dataclass
+class BenchResult:
+    """Outcome of :func:`random_policy_benchmark` for one arm (shielded or not)."""
+
+    shielded: bool
+    episodes: int
+    steps: int
+    collisions: int
+    avoidable_collisions: int
+    obstacles: int
+    unavoidable_obstacles: int  # among the obstacles hit: collision slack > 0 at spawn
+    safety_excess_steps: int
+    interventions: int
+    lexqp_solves: int
+    seconds: float
+    avoidable_episodes: list[int] = field(default_factory=list)  # seeds, for debugging
+
+    @property
+    def collision_rate(self) -> float:
+        return self.collisions / max(self.episodes, 1)
+
+    @property
+    def avoidable_collision_rate(self) -> float:
+        return self.avoidable_collisions / max(self.episodes, 1)
+
+    def as_dict(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["collision_rate"] = self.collision_rate
+        d["avoidable_collision_rate"] = self.avoidable_collision_rate
+        d["steps_per_s"] = self.steps / max(self.seconds, 1e-9)
+        return d
+
+
+def _obstacle_key(obs: np.ndarray, index: Mapping[str, int], x: float) -> float | None:
+    if obs[index["obstacle_present"]] > 0.5 and obs[index["obstacle_is_vehicle"]] < 0.5:
+        return x + float(obs[index["obstacle_distance"]])
+    return None
+
+
+def random_policy_benchmark(episodes: int = 300, shielded: bool = True, seed: int = 0,
+                            env_config: Mapping[str, Any] | None = None,
+                            shield_config: Mapping[str, Any] | None = None,
+                            params: BusParams | None = None) -> BenchResult:
+    """A uniformly random policy over random-obstacle episodes, with or without the shield.
+
+    A collision is *avoidable* when the strict LexMPC (10), planning from the state at the
+    moment the obstacle that was hit appeared (the first observation showing it), on the grid
+    aligned to absolute time and with the env's jerk limit, finds a plan with collision slack 0.
+    The world's obstacles appear at the end of a control period (``bus_env.scenario``), so the
+    first observation after the appearance is the moment the controller could first react.
+    """
+    import bus_env  # noqa: F401  (registers BusDecel-v0)
+
+    cfg = dict(BENCH_CONFIG if env_config is None else env_config)
+    env = gym.make("bus_env:BusDecel-v0", config=cfg)
+    if shielded:
+        env = MPCShield(env, params=params, config=dict(shield_config or {}))
+    base = env.unwrapped
+    index = {name: i for i, name in enumerate(base.observation_fields)}
+    strict = LexMPC("strict", params=params or base.params, env=env)
+    T = strict.params.T
+    res = BenchResult(shielded, episodes, 0, 0, 0, 0, 0, 0, 0, 0, 0.0)
+    t_start = time.perf_counter()
+    for ep in range(episodes):
+        obs, info = env.reset(seed=seed + ep)
+        rng = np.random.default_rng(seed + ep)  # the policy's actions, per episode
+        # absolute obstacle position -> the state when it first showed (planned only if hit)
+        appeared: dict[float, tuple[float, float, float, float, float | None]] = {}
+
+        def note(o: np.ndarray, inf: Mapping[str, Any],
+                 appeared: dict[float, tuple[float, float, float, float, float | None]]
+                 = appeared) -> None:
+            key = _obstacle_key(o, index, inf["position"])
+            if key is None or any(abs(key - k) < 1e-3 for k in appeared):
+                return
+            t = float(inf["time"])
+            phase = t - math.floor(t / T + 1e-9) * T
+            first = T - phase if T - phase > 1e-6 * T else None
+            appeared[key] = (inf["speed"], inf["accel"], float(o[index["desired_speed"]]),
+                             key - inf["position"], first)
+            res.obstacles += 1
+
+        note(obs, info)
+        done = False
+        while not done:
+            action = rng.uniform(-1.0, 1.0, size=(1,)).astype(np.float32)
+            obs, _, terminated, truncated, info = env.step(action)
+            res.steps += 1
+            done = terminated or truncated
+            res.safety_excess_steps += int(info["safety_excess_time"] > 0.0)
+            res.interventions += int(info.get("shield_active", False))
+            if info["collision"]:
+                res.collisions += 1
+                near = [k for k in appeared if k <= info["position"] + 1e-3]
+                avoidable = True
+                if near:
+                    v, a, vdes, dist, first = appeared[max(near)]
+                    plan = strict.plan(v, a, vdes, dist, first_interval=first)
+                    avoidable = plan.collision_free
+                res.avoidable_collisions += int(avoidable)
+                res.unavoidable_obstacles += int(not avoidable)
+                if avoidable:
+                    res.avoidable_episodes.append(seed + ep)
+            else:
+                note(obs, info)
+    res.seconds = time.perf_counter() - t_start
+    if isinstance(env, MPCShield):
+        res.lexqp_solves = env.lexqp_solves
+    env.close()
+    return res
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m controllers.shield",
+        description="Random policy over random-obstacle episodes, with and without MPCShield: "
+                    "collision rates and collisions the strict LexMPC could have avoided.")
+    parser.add_argument("--episodes", type=int, default=300)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--safety", choices=SAFETY_OPTIONS, default="hard")
+    parser.add_argument("--mode", choices=MODES, default="project")
+    args = parser.parse_args(argv)
+    for shielded in (False, True):
+        r = random_policy_benchmark(args.episodes, shielded, args.seed,
+                                    shield_config={"safety": args.safety, "mode": args.mode})
+        d = r.as_dict()
+        print(f"{'shielded  ' if shielded else 'unshielded'}: {r.episodes} episodes, "
+              f"{r.steps} steps, {r.obstacles} obstacles ({r.unavoidable_obstacles} unavoidable "
+              f"at spawn), collisions {r.collisions} (rate {r.collision_rate:.3f}/episode), "
+              f"avoidable collisions {r.avoidable_collisions} "
+              f"(rate {r.avoidable_collision_rate:.3f}), steps with |a| > a_max "
+              f"{r.safety_excess_steps}, interventions {r.interventions}, "
+              f"LexQP solves {r.lexqp_solves}, {d['steps_per_s']:.0f} steps/s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
