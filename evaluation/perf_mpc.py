@@ -41,26 +41,33 @@ def random_states(n: int, seed: int = 0) -> list[RandomState]:
                         float(rng.uniform(10.0, 90.0))) for _ in range(n)]
 
 
-class CvxpyLexMPC:
-    """LexP (10) or (8) in cvxpy with parameters, solved level by level (benchmark baseline)."""
+class _CvxpyMotion:
+    """Parameters (v0, a0, v_des, x_obs), variables u and the affine motion, in cvxpy."""
 
-    def __init__(self, policy: str, params: BusParams | None = None, tol: float = 1e-7) -> None:
+    def _setup(self, params: BusParams | None) -> tuple[Any, BusParams, int, int, Any, Any, Any]:
         import cvxpy as cp
 
-        self.cp = cp
         p = params or BusParams()
         m = AffineMotion.build(interval_grid(p.T, p.N))
         K, n = m.K, m.K - 1
         self.v0, self.a0 = cp.Parameter(), cp.Parameter()
         self.vdes, self.xobs = cp.Parameter(), cp.Parameter()
-        u = cp.Variable(n)
-        self.u = u
+        self.u = cp.Variable(n)
 
         def aff(triple: tuple[np.ndarray, np.ndarray, np.ndarray]) -> Any:
             Q, qv, qa = triple
-            return Q @ u + qv * self.v0 + qa * self.a0
+            return Q @ self.u + qv * self.v0 + qa * self.a0
 
-        x, v, vm = aff(m.position), aff(m.speed), aff(m.mid_speed)
+        return cp, p, K, n, aff(m.position), aff(m.speed), aff(m.mid_speed)
+
+
+class CvxpyLexMPC(_CvxpyMotion):
+    """LexP (10) or (8) in cvxpy with parameters, solved level by level (benchmark baseline)."""
+
+    def __init__(self, policy: str, params: BusParams | None = None, tol: float = 1e-7) -> None:
+        cp, p, K, n, x, v, vm = self._setup(params)
+        self.cp = cp
+        u = self.u
         base = [v[K] == 0, v[1:K] >= 0, v[1:K] <= p.max_speed, vm >= 0, vm <= p.max_speed]
         w = cp.Variable(K, nonneg=True)
         s = cp.Variable(n, nonneg=True)
@@ -96,25 +103,12 @@ class CvxpyLexMPC:
         return np.asarray(self.u.value)
 
 
-class CvxpyWeightedMPC:
+class CvxpyWeightedMPC(_CvxpyMotion):
     """QP (11) in cvxpy with parameters (benchmark baseline)."""
 
     def __init__(self, params: BusParams | None = None) -> None:
-        import cvxpy as cp
-
-        p = params or BusParams()
-        m = AffineMotion.build(interval_grid(p.T, p.N))
-        K, n = m.K, m.K - 1
-        self.v0, self.a0 = cp.Parameter(), cp.Parameter()
-        self.vdes, self.xobs = cp.Parameter(), cp.Parameter()
-        u = cp.Variable(n)
-        self.u = u
-
-        def aff(triple: tuple[np.ndarray, np.ndarray, np.ndarray]) -> Any:
-            Q, qv, qa = triple
-            return Q @ u + qv * self.v0 + qa * self.a0
-
-        x, v, vm = aff(m.position), aff(m.speed), aff(m.mid_speed)
+        cp, p, K, n, x, v, vm = self._setup(params)
+        u = self.u
         w = cp.Variable(K, nonneg=True)
         s = cp.Variable(n, nonneg=True)
         g = p.gamma
