@@ -129,6 +129,12 @@ def paper_figures(out: Path, closed: bool = True,
     """Write Figs. 2-6 to ``out``; returns the files written."""
     written = []
     for fig in PAPER_FIGURES:
+        if fig.policy == "weighted":
+            try:
+                import controllers.weighted  # noqa: F401
+            except ImportError:
+                progress(f"skipped Fig. {fig.number}: controllers.weighted is not available")
+                continue
         plan = open_loop(fig)
         run = closed_loop(fig) if closed else None
         path = plot_figure(fig, plan, run, out / f"paper-fig{fig.number}.png")
