@@ -8,6 +8,7 @@ from controllers.lexqp import Level, LexQP, LexSettings, LexSolution
 from controllers.mpc import LeadVehicle, LexMPC
 from controllers.plan import Plan
 from controllers.shield import MPCShield, ShieldConfig
+from controllers.weighted import WeightedMPC, WeightedSettings
 
 __all__ = [
     "DefensiveConfig",
@@ -21,5 +22,7 @@ __all__ = [
     "MPCShield",
     "Plan",
     "ShieldConfig",
+    "WeightedMPC",
+    "WeightedSettings",
     "step_in_region",
 ]

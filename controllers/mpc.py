@@ -38,41 +38,18 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from bus_env.params import BusParams
+from controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
+from controllers.closed_loop import lead_vehicle_bound as lead_vehicle_bound  # re-exported
 from controllers.lexqp import Level, LexQP, LexSettings, LexSolution
 from controllers.motion import AffineMotion, interval_grid
 from controllers.plan import Plan
 
 POLICIES = ("strict", "at_all_cost", "comfort", "by_kind")
-
-
-@dataclass(frozen=True)
-class LeadVehicle:
-    """A vehicle ahead: distance from the bus front to its rear (m), speed (m/s), accel (m/s^2)."""
-
-    distance: float
-    speed: float
-    accel: float = 0.0
-
-
-def lead_vehicle_bound(
-    lead: LeadVehicle, times: np.ndarray, brake_decel: float, gap: float
-) -> np.ndarray:
-    """Worst-case rear position of a lead vehicle at ``times`` minus ``gap`` (m).
-
-    The lead vehicle is assumed to brake at ``brake_decel`` from t = 0 until it stops and then
-    stay: x_L(t) = d + v t - b t^2 / 2 for t <= v / b, d + v^2 / (2 b) afterwards.
-    """
-    v = max(lead.speed, 0.0)
-    t_stop = v / brake_decel
-    t = np.minimum(times, t_stop)
-    return lead.distance + v * t - 0.5 * brake_decel * t * t - gap
 
 
 class _Formulation:
@@ -183,7 +160,14 @@ class _Formulation:
         return self.solver.solve(e, np.concatenate(lo), np.concatenate(hi), data, guess)
 
     def to_plan(
-        self, sol: LexSolution, v0: float, a0: float, x_obs: np.ndarray, policy: str, t0: float
+        self,
+        sol: LexSolution,
+        v0: float,
+        a0: float,
+        x_obs: np.ndarray,
+        policy: str,
+        t0: float,
+        feasibility_tolerance: float,
     ) -> Plan:
         m = self.motion
         u = sol.z
@@ -202,37 +186,21 @@ class _Formulation:
             comfort_slack=comfort,
             collision_slack=collision,
             obstacle=x_obs.copy(),
-            status=_plan_status(sol),
+            status=_plan_status(sol, feasibility_tolerance),
             solve_time=time.perf_counter() - t0,
             policy=policy,
             levels={lv.name: lv.value for lv in sol.levels},
         )
 
 
-#: Hard constraints met within this (m, m/s, m/s^2) count as met: float32 observations resolve
-#: ~1e-5 m at 100 m, a bus standing at a stop line re-plans from states a hair past it, and the
-#: env counts a contact closer than 1 mm as no crossing (its ``contact_tolerance``).
-FEASIBILITY_TOLERANCE = 1e-3
-
-
-def _plan_status(sol: LexSolution) -> str:
-    """The plan's status: ``"infeasible"`` only for hard violations above the tolerance."""
-    if (
-        sol.status == "infeasible"
-        and np.max(sol.hard_violation, initial=0.0) <= FEASIBILITY_TOLERANCE
-    ):
+def _plan_status(sol: LexSolution, tolerance: float) -> str:
+    """The plan's status: ``"infeasible"`` only for hard violations above ``tolerance``."""
+    if sol.status == "infeasible" and np.max(sol.hard_violation, initial=0.0) <= tolerance:
         return "optimal"
     return sol.status
 
 
-def _finite(name: str, value: float) -> float:
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return value
-
-
-class LexMPC:
+class LexMPC(ClosedLoopMPC):
     """The paper's lexicographic MPC (Secs. II-IV), as a planner and as a policy.
 
     Args:
@@ -265,24 +233,16 @@ class LexMPC:
             raise ValueError(f"unknown policy {policy!r}; choose from {POLICIES}")
         self.policy = policy
         self.params = params or BusParams()
-        self.lead_brake_decel = _finite("lead_brake_decel", lead_brake_decel)
-        if self.lead_brake_decel <= 0:
-            raise ValueError("lead_brake_decel must be > 0")
-        self.gap = _finite("gap", gap)
-        self.stop_margin = _finite("stop_margin", stop_margin)
         self.settings = settings or LexSettings()
         self._formulations: dict[tuple, _Formulation] = {}
-        self._accel_bounds: tuple[float, float] | None = None
-        self._max_jerk: float | None = None
-        self.env = None
-        self._last_plan: Plan | None = None
-        self._last_time: float | None = None
-        self._last_desired_speed = math.nan
-        self._offset = 0.0
-        self.replans = 0  # plans solved by plan_from_observation (the others were followed)
-        self.replan_tolerance = _finite("replan_tolerance", replan_tolerance)
-        if env is not None:
-            self._bind(env)
+        self._init_closed_loop(env, lead_brake_decel, gap, stop_margin, replan_tolerance)
+
+    _env_hint = "LexMPC(policy, env=env)"
+
+    def _plan_policy(self, obstacle_is_person: bool) -> str:
+        if self.policy == "by_kind":
+            return "at_all_cost" if obstacle_is_person else "strict"
+        return self.policy
 
     # ------------------------------------------------------------------ planning
     def _formulation(self, policy: str, intervals: np.ndarray) -> _Formulation:
@@ -294,26 +254,6 @@ class LexMPC:
             )
             self._formulations[key] = f
         return f
-
-    def obstacle_bounds(
-        self,
-        times: np.ndarray,
-        obstacle: float | None = None,
-        stop_line: float | None = None,
-        lead: LeadVehicle | None = None,
-    ) -> np.ndarray:
-        """Per-boundary bound x_obs,k on the bus front position at times t_1..t_K (m)."""
-        bound = np.full(len(times) - 1, math.inf)
-        for name, value in (("obstacle", obstacle), ("stop_line", stop_line)):
-            if value is not None:
-                bound = np.minimum(bound, _finite(name, value))
-        if lead is not None:
-            for name in ("distance", "speed", "accel"):
-                _finite(f"lead.{name}", getattr(lead, name))
-            bound = np.minimum(
-                bound, lead_vehicle_bound(lead, times[1:], self.lead_brake_decel, self.gap)
-            )
-        return bound
 
     def plan(
         self,
@@ -352,161 +292,4 @@ class LexMPC:
         if initial_guess is not None and len(initial_guess) != f.n:
             initial_guess = None
         sol = f.solve(v0, a0, vdes, x_obs, initial_guess)
-        return f.to_plan(sol, v0, a0, x_obs, policy, t0)
-
-    # ------------------------------------------------------------------ policy
-    def _bind(self, env: Any) -> None:
-        base = env.unwrapped
-        fields = tuple(base.observation_fields)
-        self.env = env
-        self._index = {name: i for i, name in enumerate(fields)}
-        cfg = base.config
-        self.dt = float(cfg["dt"])
-        self.action_scale = float(cfg["max_jerk"])
-        limits = getattr(base, "limits", None)
-        if limits is not None:
-            self._accel_bounds = (-float(limits.max_brake_decel), float(limits.max_traction_accel))
-            self._max_jerk = float(limits.max_jerk)
-        else:
-            self._max_jerk = self.action_scale
-
-    def _field(self, obs: np.ndarray, name: str, default: float = 0.0) -> float:
-        i = self._index.get(name)
-        return default if i is None else float(obs[i])
-
-    def _world_from_observation(self, obs: np.ndarray) -> dict[str, Any]:
-        """Desired speed and obstacles of one observation, as keyword arguments of plan()."""
-        f = self._field
-        obstacle = stop = None
-        lead = None
-        is_person = False
-        if f(obs, "obstacle_present") > 0.5:
-            # Touching (or, by round-off, a hair past) an obstacle the bus stands at: 0.
-            d = max(f(obs, "obstacle_distance"), 0.0)
-            if f(obs, "obstacle_is_vehicle") > 0.5:
-                lead = LeadVehicle(d, f(obs, "obstacle_speed"), f(obs, "obstacle_accel"))
-            else:
-                obstacle = d - self.stop_margin
-                is_person = f(obs, "obstacle_is_person") > 0.5
-        if f(obs, "stop_present") > 0.5:
-            stop = max(f(obs, "stop_distance"), 0.0) - self.stop_margin
-        return {
-            "desired_speed": f(obs, "desired_speed"),
-            "obstacle": obstacle,
-            "stop_line": stop,
-            "lead": lead,
-            "obstacle_is_person": is_person,
-        }
-
-    def _still_valid(
-        self, plan: Plan, elapsed: float, obs: np.ndarray, world: dict[str, Any]
-    ) -> bool:
-        """Whether the previous plan, ``elapsed`` s into it, is still the plan to follow.
-
-        True while its first interval is not over, the measured speed and acceleration are on
-        the plan, and the world (desired speed, obstacle bounds seen from the planned position)
-        is the one it was made for. Then re-planning would only add the freedom of a kink at
-        the current instant, which the lexicographic objective (it counts the boundary values
-        only) rewards by braking later and weaker than planned: the executed profile would
-        become a first-order lag of the plan instead of the plan.
-        """
-        if not 0.0 < elapsed < plan.times[1] - 1e-6:
-            return False
-        if abs(world["desired_speed"] - self._last_desired_speed) > 1e-6:
-            return False
-        x, v, a = plan.state_at(elapsed)
-        tol = self.replan_tolerance
-        if abs(self._field(obs, "speed") - v) > tol or abs(self._field(obs, "accel") - a) > tol:
-            return False
-        policy = self.policy
-        if policy == "by_kind":
-            policy = "at_all_cost" if world["obstacle_is_person"] else "strict"
-        if policy != plan.policy:
-            return False
-        times = np.concatenate([[0.0], plan.times[1:] - elapsed])
-        bound = (
-            self.obstacle_bounds(times, world["obstacle"], world["stop_line"], world["lead"]) + x
-        )
-        same_inf = np.isinf(bound) == np.isinf(plan.obstacle)
-        if not np.all(same_inf):
-            return False
-        finite = np.isfinite(bound)
-        return bool(np.all(np.abs(bound[finite] - plan.obstacle[finite]) <= 100 * tol))
-
-    @property
-    def last_plan(self) -> Plan | None:
-        """The plan the last :meth:`predict` followed."""
-        return self._last_plan
-
-    def plan_from_observation(self, obs: np.ndarray) -> Plan:
-        """The plan to follow at this observation (fields by name): the previous one while it
-        is still valid (:meth:`_still_valid`), else a new one on the absolute 1 s grid."""
-        t = self._field(obs, "time")
-        world = self._world_from_observation(obs)
-        plan = self._last_plan
-        if plan is not None and self._last_time is not None:
-            elapsed = t - self._last_time
-            if self._still_valid(plan, elapsed, obs, world):
-                self._offset = elapsed
-                return plan
-        T = self.params.T
-        phase = t - math.floor(t / T + 1e-9) * T
-        first = T - phase
-        if first <= 1e-6 * T:
-            first = T
-        guess = None
-        intervals = interval_grid(T, self.params.N, first)
-        if plan is not None and self._last_time is not None:
-            times = np.cumsum(intervals)[:-1] + (t - self._last_time)
-            guess = plan.shifted_guess(times)
-        plan = self.plan(
-            self._field(obs, "speed"),
-            self._field(obs, "accel"),
-            first_interval=first,
-            initial_guess=guess,
-            **world,
-        )
-        self._last_plan, self._last_time, self._offset = plan, t, 0.0
-        self._last_desired_speed = world["desired_speed"]
-        self.replans += 1
-        return plan
-
-    def action_from_plan(self, plan: Plan, accel: float | None = None) -> np.ndarray:
-        """Normalised jerk that brings the acceleration onto the plan one period later.
-
-        ``accel`` is the measured acceleration (default: the plan's at the current offset).
-        """
-        start = self._offset
-        a_now = float(plan.accel_at(start)) if accel is None else accel
-        jerk = (float(plan.accel_at(start + self.dt)) - a_now) / self.dt
-        return np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)], dtype=np.float32)
-
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: Any = None,
-        episode_start: Sequence[bool] | np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, Any]:
-        """stable-baselines3's policy signature: observation(s) -> normalised jerk action(s)."""
-        if self.env is None:
-            raise ValueError("LexMPC.predict needs an env: LexMPC(policy, env=env)")
-        obs = np.asarray(observation, dtype=float)
-        if episode_start is not None and np.any(episode_start):
-            self.reset()
-        if obs.ndim == 2:
-            if obs.shape[0] != 1:
-                raise ValueError("LexMPC.predict handles one env at a time (batch of 1)")
-            obs = obs[0]
-            action = self.action_from_plan(
-                self.plan_from_observation(obs), self._field(obs, "accel")
-            )
-            return action[None, :], state
-        plan = self.plan_from_observation(obs)
-        return self.action_from_plan(plan, self._field(obs, "accel")), state
-
-    def reset(self) -> None:
-        """Forget the previous plan (call at episode start)."""
-        self._last_plan = None
-        self._last_time = None
-        self._offset = 0.0
+        return f.to_plan(sol, v0, a0, x_obs, policy, t0, self.feasibility_tolerance)

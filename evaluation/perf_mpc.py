@@ -112,7 +112,10 @@ class CvxpyWeightedMPC(_CvxpyMotion):
         w = cp.Variable(K, nonneg=True)
         s = cp.Variable(n, nonneg=True)
         g = p.gamma
-        cost = cp.sum_squares(w + p.alpha) + cp.sum_squares(s + p.beta)
+        # (w + alpha)^2 expanded without its constant: the squared form with alpha = 5e7 is
+        # numerically hopeless for the conic solvers (objective values ~1e17).
+        cost = (cp.sum_squares(w) + 2 * p.alpha * cp.sum(w) + cp.sum_squares(s)
+                + 2 * p.beta * cp.sum(s))
         for k in range(1, K + 1):
             cost += g ** (K - k + 0.5) * cp.square(vm[k - 1] - self.vdes)
             cost += g ** (K - k) * cp.square(v[k] - self.vdes)

@@ -1,0 +1,289 @@
+"""The closed loop shared by the MPC controllers: observation in, normalised jerk out.
+
+:class:`ClosedLoopMPC` is the base of :class:`controllers.mpc.LexMPC` and
+:class:`controllers.weighted.WeightedMPC`. It turns an env observation (fields by name) into the
+world a plan is made for (desired speed, static obstacle, stop line, lead vehicle), decides
+whether the previous plan is still the one to follow, re-plans on the absolute 1 s grid with a
+shorter first interval (``controllers.motion.interval_grid``) when it is not, and turns the
+plan into the jerk that makes the acceleration follow the plan's piecewise-linear profile. A
+subclass provides :meth:`plan` (the formulation) and :meth:`_plan_policy` (the ``policy`` name
+its plans carry for a given world).
+
+Obstacles: a static obstacle and a stop line bound every x_k by their distance; a lead vehicle
+bounds x_k by its predicted rear position under a *worst-case braking assumption*: from now on
+it brakes at ``lead_brake_decel`` until it stands still, so that no braking of the lead vehicle
+can surprise the plan; ``gap`` metres are kept to it in addition (:meth:`obstacle_bounds`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from controllers.motion import interval_grid
+from controllers.plan import Plan
+
+
+@dataclass(frozen=True)
+class LeadVehicle:
+    """A vehicle ahead: distance from the bus front to its rear (m), speed (m/s), accel (m/s^2)."""
+
+    distance: float
+    speed: float
+    accel: float = 0.0
+
+
+def lead_vehicle_bound(
+    lead: LeadVehicle, times: np.ndarray, brake_decel: float, gap: float
+) -> np.ndarray:
+    """Worst-case rear position of a lead vehicle at ``times`` minus ``gap`` (m).
+
+    The lead vehicle is assumed to brake at ``brake_decel`` from t = 0 until it stops and then
+    stay: x_L(t) = d + v t - b t^2 / 2 for t <= v / b, d + v^2 / (2 b) afterwards.
+    """
+    v = max(lead.speed, 0.0)
+    t_stop = v / brake_decel
+    t = np.minimum(times, t_stop)
+    return lead.distance + v * t - 0.5 * brake_decel * t * t - gap
+
+
+def _finite(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+#: In closed loop, hard constraints met within this (m, m/s, m/s^2) count as met: float32
+#: observations resolve ~1e-5 m at 100 m, a bus standing at a stop line re-plans from states a
+#: hair past it, and the env counts a contact closer than 1 mm as no crossing (its
+#: ``contact_tolerance``). Plans made without an env use 1e-6 (``feasibility_tolerance``).
+CLOSED_LOOP_FEASIBILITY_TOLERANCE = 1e-3
+
+
+class ClosedLoopMPC:
+    """Observation decoding, plan following and action computation of an MPC policy.
+
+    Subclasses call :meth:`_init_closed_loop` from their ``__init__`` (after setting
+    ``self.params``) and implement ``plan(speed, accel, desired_speed, obstacle, *, stop_line,
+    lead, obstacle_is_person, first_interval, initial_guess) -> Plan`` and
+    :meth:`_plan_policy`.
+    """
+
+    #: How to construct the controller with an env, for the error message of :meth:`predict`.
+    _env_hint = "Controller(..., env=env)"
+
+    def _init_closed_loop(
+        self,
+        env: Any,
+        lead_brake_decel: float,
+        gap: float,
+        stop_margin: float,
+        replan_tolerance: float,
+    ) -> None:
+        self.lead_brake_decel = _finite("lead_brake_decel", lead_brake_decel)
+        if self.lead_brake_decel <= 0:
+            raise ValueError("lead_brake_decel must be > 0")
+        self.gap = _finite("gap", gap)
+        self.stop_margin = _finite("stop_margin", stop_margin)
+        self._accel_bounds: tuple[float, float] | None = None
+        self._max_jerk: float | None = None
+        self.env = None
+        self._last_plan: Plan | None = None
+        self._last_time: float | None = None
+        self._last_desired_speed = math.nan
+        self._offset = 0.0
+        self.replans = 0  # plans solved by plan_from_observation (the others were followed)
+        self.replan_tolerance = _finite("replan_tolerance", replan_tolerance)
+        self.feasibility_tolerance = 1e-6
+        if env is not None:
+            self._bind(env)
+
+    def _plan_policy(self, obstacle_is_person: bool) -> str:
+        """The ``policy`` of the plan :meth:`plan` makes for this world."""
+        raise NotImplementedError
+
+    def plan(self, *args: Any, **kwargs: Any) -> Plan:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ world
+    def obstacle_bounds(
+        self,
+        times: np.ndarray,
+        obstacle: float | None = None,
+        stop_line: float | None = None,
+        lead: LeadVehicle | None = None,
+    ) -> np.ndarray:
+        """Per-boundary bound x_obs,k on the bus front position at times t_1..t_K (m)."""
+        bound = np.full(len(times) - 1, math.inf)
+        for name, value in (("obstacle", obstacle), ("stop_line", stop_line)):
+            if value is not None:
+                bound = np.minimum(bound, _finite(name, value))
+        if lead is not None:
+            for name in ("distance", "speed", "accel"):
+                _finite(f"lead.{name}", getattr(lead, name))
+            bound = np.minimum(
+                bound, lead_vehicle_bound(lead, times[1:], self.lead_brake_decel, self.gap)
+            )
+        return bound
+
+    # ------------------------------------------------------------------ policy
+    def _bind(self, env: Any) -> None:
+        base = env.unwrapped
+        fields = tuple(base.observation_fields)
+        self.env = env
+        self._index = {name: i for i, name in enumerate(fields)}
+        cfg = base.config
+        self.feasibility_tolerance = max(self.feasibility_tolerance,
+                                         CLOSED_LOOP_FEASIBILITY_TOLERANCE)
+        self.dt = float(cfg["dt"])
+        self.action_scale = float(cfg["max_jerk"])
+        limits = getattr(base, "limits", None)
+        if limits is not None:
+            self._accel_bounds = (-float(limits.max_brake_decel), float(limits.max_traction_accel))
+            self._max_jerk = float(limits.max_jerk)
+        else:
+            self._max_jerk = self.action_scale
+
+    def _field(self, obs: np.ndarray, name: str, default: float = 0.0) -> float:
+        i = self._index.get(name)
+        return default if i is None else float(obs[i])
+
+    def _world_from_observation(self, obs: np.ndarray) -> dict[str, Any]:
+        """Desired speed and obstacles of one observation, as keyword arguments of plan()."""
+        f = self._field
+        obstacle = stop = None
+        lead = None
+        is_person = False
+        if f(obs, "obstacle_present") > 0.5:
+            # Touching (or, by round-off, a hair past) an obstacle the bus stands at: 0.
+            d = max(f(obs, "obstacle_distance"), 0.0)
+            if f(obs, "obstacle_is_vehicle") > 0.5:
+                lead = LeadVehicle(d, f(obs, "obstacle_speed"), f(obs, "obstacle_accel"))
+            else:
+                obstacle = d - self.stop_margin
+                is_person = f(obs, "obstacle_is_person") > 0.5
+        if f(obs, "stop_present") > 0.5:
+            stop = max(f(obs, "stop_distance"), 0.0) - self.stop_margin
+        return {
+            "desired_speed": f(obs, "desired_speed"),
+            "obstacle": obstacle,
+            "stop_line": stop,
+            "lead": lead,
+            "obstacle_is_person": is_person,
+        }
+
+    def _still_valid(
+        self, plan: Plan, elapsed: float, obs: np.ndarray, world: dict[str, Any]
+    ) -> bool:
+        """Whether the previous plan, ``elapsed`` s into it, is still the plan to follow.
+
+        True while its first interval is not over, the measured speed and acceleration are on
+        the plan, and the world (desired speed, obstacle bounds seen from the planned position)
+        is the one it was made for. Then re-planning would only add the freedom of a kink at
+        the current instant, which the lexicographic objective (it counts the boundary values
+        only) rewards by braking later and weaker than planned: the executed profile would
+        become a first-order lag of the plan instead of the plan.
+        """
+        if not 0.0 < elapsed < plan.times[1] - 1e-6:
+            return False
+        if abs(world["desired_speed"] - self._last_desired_speed) > 1e-6:
+            return False
+        x, v, a = plan.state_at(elapsed)
+        tol = self.replan_tolerance
+        if abs(self._field(obs, "speed") - v) > tol or abs(self._field(obs, "accel") - a) > tol:
+            return False
+        if self._plan_policy(world["obstacle_is_person"]) != plan.policy:
+            return False
+        times = np.concatenate([[0.0], plan.times[1:] - elapsed])
+        bound = (
+            self.obstacle_bounds(times, world["obstacle"], world["stop_line"], world["lead"]) + x
+        )
+        same_inf = np.isinf(bound) == np.isinf(plan.obstacle)
+        if not np.all(same_inf):
+            return False
+        finite = np.isfinite(bound)
+        return bool(np.all(np.abs(bound[finite] - plan.obstacle[finite]) <= 100 * tol))
+
+    @property
+    def last_plan(self) -> Plan | None:
+        """The plan the last :meth:`predict` followed."""
+        return self._last_plan
+
+    def plan_from_observation(self, obs: np.ndarray) -> Plan:
+        """The plan to follow at this observation (fields by name): the previous one while it
+        is still valid (:meth:`_still_valid`), else a new one on the absolute 1 s grid."""
+        t = self._field(obs, "time")
+        world = self._world_from_observation(obs)
+        plan = self._last_plan
+        if plan is not None and self._last_time is not None:
+            elapsed = t - self._last_time
+            if self._still_valid(plan, elapsed, obs, world):
+                self._offset = elapsed
+                return plan
+        T = self.params.T
+        phase = t - math.floor(t / T + 1e-9) * T
+        first = T - phase
+        if first <= 1e-6 * T:
+            first = T
+        guess = None
+        intervals = interval_grid(T, self.params.N, first)
+        if plan is not None and self._last_time is not None:
+            times = np.cumsum(intervals)[:-1] + (t - self._last_time)
+            guess = plan.shifted_guess(times)
+        plan = self.plan(
+            self._field(obs, "speed"),
+            self._field(obs, "accel"),
+            first_interval=first,
+            initial_guess=guess,
+            **world,
+        )
+        self._last_plan, self._last_time, self._offset = plan, t, 0.0
+        self._last_desired_speed = world["desired_speed"]
+        self.replans += 1
+        return plan
+
+    def action_from_plan(self, plan: Plan, accel: float | None = None) -> np.ndarray:
+        """Normalised jerk that brings the acceleration onto the plan one period later.
+
+        ``accel`` is the measured acceleration (default: the plan's at the current offset).
+        """
+        start = self._offset
+        a_now = float(plan.accel_at(start)) if accel is None else accel
+        jerk = (float(plan.accel_at(start + self.dt)) - a_now) / self.dt
+        return np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)], dtype=np.float32)
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: Sequence[bool] | np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """stable-baselines3's policy signature: observation(s) -> normalised jerk action(s)."""
+        name = type(self).__name__
+        if self.env is None:
+            raise ValueError(f"{name}.predict needs an env: {self._env_hint}")
+        obs = np.asarray(observation, dtype=float)
+        if episode_start is not None and np.any(episode_start):
+            self.reset()
+        if obs.ndim == 2:
+            if obs.shape[0] != 1:
+                raise ValueError(f"{name}.predict handles one env at a time (batch of 1)")
+            obs = obs[0]
+            action = self.action_from_plan(
+                self.plan_from_observation(obs), self._field(obs, "accel")
+            )
+            return action[None, :], state
+        plan = self.plan_from_observation(obs)
+        return self.action_from_plan(plan, self._field(obs, "accel")), state
+
+    def reset(self) -> None:
+        """Forget the previous plan (call at episode start)."""
+        self._last_plan = None
+        self._last_time = None
+        self._offset = 0.0

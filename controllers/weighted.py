@@ -1,0 +1,711 @@
+"""The paper's single weighted QP (11), solved with proxsuite's dense QP: :class:`WeightedMPC`.
+
+Problem (11) over z = (u, s, w), u = (a_1..a_{K-1}) (acceleration parameterisation (15)/(16),
+:mod:`controllers.motion`), s = (s_1..s_{K-1}), w = (w_1..w_K)::
+
+    minimise  sum_k (w_k + alpha)^2 + (s_k + beta)^2
+                    + gamma^(K-k+1/2) (v_{k-1/2} - v_des)^2 + gamma^(K-k) (v_k - v_des)^2
+    s.t.      |a_k| <= a_max, |a_k| <= a_c + s_k          (k = 1..K-1)
+              0 <= v_{k/2} <= v_max                        (k = 1..2K-1)
+              x_k <= x_obs,k + w_k                         (k = 1..K)
+              w, s >= 0,   v_K = 0,   a_K = 0 (eliminated)
+
+with alpha = beta = 5e7, gamma = 1.5 (``BusParams``) and K = N (or N + 1 with the closed loop's
+shorter first interval, whose K replaces N in the exponents). Up to the constant sum alpha^2 +
+beta^2, the objective is Q(z) + 2 (alpha sum w + beta sum s) with the well-scaled quadratic
+Q = |w|^2 + |s|^2 + speed terms.
+
+Rescaling (why it is exact)
+---------------------------
+The linear terms 2 alpha w, 2 beta s are 1e8 while Q's gradient is ~1e2..1e4, and no diagonal
+scaling of variables, rows or objective changes that ratio: the optimal multipliers of the
+comfort / obstacle rows are ~2 alpha and must cancel to the 1e-8 relative level in the
+stationarity condition, which is why a naive rescaling (dividing the objective by alpha) still
+loses ~1e-2. Instead the QP that is solved has the penalty weights divided by a common factor c:
+alpha' = alpha / c, beta' = beta / c, with alpha' = ``WeightedSettings.penalty`` = 1e5.
+
+Why the minimiser does not change: write L(z) = alpha sum w + beta sum s, P for the feasible
+polyhedron and L* = min_P L. Q is strictly convex (v_1..v_{K-1} determine u; s, w enter
+squared), so min {Q : z in P, L(z) <= L*} has a unique solution z*, and since the constraints
+are linear it has a Lagrange multiplier mu* >= 0 for L <= L*. For every rho >= mu* and z in P,
+Q(z) + rho L(z) >= Q(z) + mu* (L(z) - L*) + rho L* >= Q(z*) + rho L* (the first step uses
+L(z) >= L*, the second that z* minimises the Lagrangian over P). So z* is the unique minimiser
+of Q + rho L for *every* rho >= mu*: (11) is rho = 2 and the solved QP is rho = 2/c, with the
+same minimiser whenever 2/c >= mu* (the exact-penalty threshold). With alpha = beta, per unit of
+sum w + sum s the penalty is 2 alpha = 1e8 in (11) and 2 alpha' = 2e5 in the solved QP, and the
+threshold (the marginal value of the speed terms per unit of sum w + sum s) is bounded by about
+2 (sum of the gamma weights) v_max ~ 1e4; measured: at most 1.1e4 over 300 random states on
+grids of 12 and 13 intervals. So alpha' = 1e5 keeps a margin of ~20 while the QP's multipliers
+drop from 1e8 to 2e5.
+
+Certificate: this is checked per plan, not taken on trust. For the optimal active set of the
+rescaled QP the derivative of the KKT solution with respect to the penalty scale (g moving along
+(0, 2 beta', 2 alpha')) is computed: when it has dz = 0 and multiplier derivatives of the right
+signs, the same z and active set stay optimal for every larger scale, in particular for the
+paper's alpha = beta = 5e7, so z is the minimiser of (11) itself. A plan whose active set fails
+this test is returned with status ``"inaccurate"``. (For a degenerate active set whose KKT
+basis cannot be formed, the plan is verified for the rescaled QP and the margin above is
+relied on.)
+
+proxsuite and the active-set warm start
+---------------------------------------
+One proxsuite ``dense.QP`` per interval grid (and env limits) is built once (all bounds as
+general rows, so that every multiplier can be warm-started); per call only g, b, l, u are
+updated. All of them are affine in theta = (v_0, a_0, v_des, x_obs,1..K, 1) (a missing obstacle
+is a bound no plan can reach), so they come from one precomputed matrix-vector product.
+proxsuite's augmented-Lagrangian iterations cost ~40-60 us each here and a cold solve takes
+30-100 of them (1-5 ms), far above the 0.2 ms target, so the warm start carries the active
+set: after each solve, the optimal active set (rows with nonzero multipliers, made linearly
+independent by Gram-Schmidt) defines a *critical region*: the KKT solution of that active set as
+an affine map of theta, and the inequalities (every row's slack >= 0, multiplier signs) under
+which it is optimal. Up to ``max_regions`` regions are cached per grid (least recently used
+evicted) and checked all at once (one float32 matrix-vector product, confirmed in float64). A
+region that contains theta gives the exact primal-dual solution, passed to proxsuite as its
+WARM_START (x, y, z) guess, which proxsuite confirms in 0 iterations; the plan is that exact
+solution. When no region contains theta, proxsuite starts from the least violated region's
+solution, then cold, then (rare stalls with a 1e-4 primal residual) from its previous result
+with ``long_max_iter`` iterations; each result is verified here: the KKT system of the active set
+its multipliers indicate must reproduce it and meet every optimality condition (this also
+polishes a solve stopped by the iteration bound), or else its stationarity and
+complementarity residuals are checked directly. proxsuite's own status is never trusted and
+its infeasibility detection is switched off (it flags feasible problems of this family).
+
+Measured on this 2-core machine (1,000 random states, v_0 in [0, 11.11], a_0 in [-3, 1],
+obstacle none or 5-80 m, empty caches at start): see the report of the change and
+``python -m evaluation.perf mpc``; a plan from a cached region takes ~0.15-0.2 ms, one that
+needs proxsuite's iterations 1-5 ms.
+
+Failures
+--------
+If no attempt gives a finite result meeting the hard constraints (|a| <= a_max, speed bounds,
+v_K = 0) within ``feasibility_tol``, the plan is :class:`controllers.mpc.LexMPC` ``"strict"``'s
+(10), which has the same hard set and returns the least-violating plan when it is infeasible:
+status ``"infeasible"`` (hard set infeasible, e.g. an initial deceleration the bound v >= 0
+cannot absorb) or ``"fallback"`` (proxsuite failed on a feasible problem). A result that meets
+the hard constraints but could not be verified optimal has status ``"inaccurate"``.
+``plan.policy`` is ``"weighted"`` in every case.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import proxsuite
+
+from bus_env.params import BusParams
+from controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
+from controllers.motion import AffineMotion, interval_grid
+from controllers.mpc import LexMPC
+from controllers.plan import Plan
+
+_PQP = proxsuite.proxqp
+
+
+@dataclass(frozen=True)
+class WeightedSettings:
+    """Numerical settings of :class:`WeightedMPC`.
+
+    Attributes:
+        penalty: alpha' of the solved QP; beta' = penalty * beta / alpha (the common factor keeps
+            the minimiser, see the module docstring). Must stay above the exact-penalty
+            threshold (~1e4); each plan's active set is certified against it.
+        eps_abs: proxsuite's absolute KKT accuracy.
+        max_iter, max_iter_in: proxsuite's bounds on outer and inner iterations.
+        long_max_iter: outer iteration bound of the last attempt, after a solve that stalled
+            with a primal residual below ``stall_residual`` (m/s, m/s^2); a larger residual
+            means an infeasible hard set, left to the fallback at once.
+        max_regions: critical regions (active sets) cached per interval grid (0: none).
+        region_tol: a region contains theta when its inequalities hold to this (m, m/s,
+            m/s^2; multipliers relative to the penalty).
+        feasibility_tol: a result is accepted when it meets the hard constraints to this
+            (m/s, m/s^2); otherwise the next attempt, finally the fallback, takes over.
+    """
+
+    penalty: float = 1.0e5
+    eps_abs: float = 1e-8
+    max_iter: int = 60
+    max_iter_in: int = 200
+    long_max_iter: int = 1500
+    stall_residual: float = 1e-3
+    max_regions: int = 64
+    region_tol: float = 1e-9
+    feasibility_tol: float = 1e-5
+
+    def __post_init__(self) -> None:
+        for name in ("penalty", "eps_abs", "region_tol", "feasibility_tol", "stall_residual"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(
+                    f"WeightedSettings.{name} must be a positive number, got {value!r}"
+                )
+        for name in ("max_iter", "max_iter_in", "long_max_iter", "max_regions"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"WeightedSettings.{name} must be an int >= 0, got {value!r}")
+        if min(self.max_iter, self.max_iter_in, self.long_max_iter) < 1:
+            raise ValueError("WeightedSettings iteration bounds must be >= 1")
+
+
+class _Regions:
+    """Critical regions of one QP: affine solution maps and the inequalities where they hold."""
+
+    def __init__(self, capacity: int, n_check: int, nz: int, ndual: int, p: int) -> None:
+        self.capacity = capacity
+        self.n_check = n_check
+        self.count = 0
+        self.W = np.zeros((capacity * n_check, p))  # stacked checks, W_r theta >= 0 inside
+        self.W32 = np.zeros((capacity * n_check, p), dtype=np.float32)
+        self.X = np.zeros((capacity, nz, p))
+        self.Y = np.zeros((capacity, ndual, p))
+        self.certified = np.zeros(capacity, dtype=bool)
+        self.last_hit = np.zeros(capacity, dtype=np.int64)
+        self.clock = 0
+
+    def find(self, theta: np.ndarray, tol: float) -> tuple[int, bool]:
+        """The region containing theta (or the least violated one) and whether it contains it.
+
+        A float32 pass over all regions picks the least violated one, whose float64 check
+        decides (the stack is memory-bound: halving its bytes halves the time).
+        """
+        if self.count == 0:
+            return -1, False
+        m = self.n_check
+        vals = self.W32[: self.count * m] @ theta.astype(np.float32)
+        r = int(vals.reshape(self.count, m).min(axis=1).argmax())
+        inside = float((self.W[r * m : (r + 1) * m] @ theta).min()) >= -tol
+        if inside:
+            self.clock += 1
+            self.last_hit[r] = self.clock
+        return r, inside
+
+    def add(self, W: np.ndarray, X: np.ndarray, Y: np.ndarray, certified: bool) -> None:
+        if self.capacity == 0:
+            return
+        if self.count < self.capacity:
+            r = self.count
+            self.count += 1
+        else:
+            r = int(self.last_hit.argmin())  # least recently used
+        m = self.n_check
+        block = self.W[r * m : (r + 1) * m]
+        block[:] = 0.0
+        block[: len(W)] = W
+        self.W32[r * m : (r + 1) * m] = block
+        self.X[r] = X
+        self.Y[r] = Y
+        self.certified[r] = certified
+        self.clock += 1
+        self.last_hit[r] = self.clock
+
+
+class _WeightedQP:
+    """QP (11), rescaled, on one interval grid: matrices, the proxsuite object, the regions."""
+
+    def __init__(
+        self,
+        intervals: np.ndarray,
+        params: BusParams,
+        accel_bounds: tuple[float, float] | None,
+        max_jerk: float | None,
+        settings: WeightedSettings,
+    ) -> None:
+        self.params = params
+        self.settings = settings
+        self.motion = m = AffineMotion.build(intervals)
+        K = m.K
+        n = K - 1
+        nz = 2 * n + K
+        p = K + 4  # theta = (v0, a0, vdes, x_obs_1..x_obs_K, 1)
+        self.K, self.n, self.nz, self.p = K, n, nz, p
+        iv, ia, ides, i1 = 0, 1, 2, p - 1
+        X, Xv, Xa = m.position
+        V, Vv, Va = m.speed
+        Vm, Vmv, Vma = m.mid_speed
+        Aq, _, Aa = m.accel
+        g_ = params.gamma
+        scale = settings.penalty / params.alpha
+        self.alpha_s = params.alpha * scale
+        self.beta_s = params.beta * scale
+        # A position bound that no plan can reach stands for "no obstacle" (keeps theta finite).
+        self.far = 10.0 * params.max_speed * m.times[-1] + 1e3
+
+        # Objective 1/2 z'Hz + g'z: speed terms over the 2K half-point speeds, |s|^2 + |w|^2,
+        # linear penalties 2 beta' s, 2 alpha' w.
+        rows, cv, ca, wts = [], [], [], []
+        for k in range(1, K + 1):
+            rows += [Vm[k - 1], V[k]]
+            cv += [Vmv[k - 1], Vv[k]]
+            ca += [Vma[k - 1], Va[k]]
+            wts += [g_ ** (K - k + 0.5), g_ ** (K - k)]
+        R, Rv, Ra, Wt = np.array(rows), np.array(cv), np.array(ca), np.array(wts)
+        H = np.zeros((nz, nz))
+        H[:n, :n] = 2.0 * R.T @ (Wt[:, None] * R)
+        H[n:, n:] = 2.0 * np.eye(nz - n)
+        self.H = H
+        G = np.zeros((nz, p))
+        G[:n, iv] = 2.0 * R.T @ (Wt * Rv)
+        G[:n, ia] = 2.0 * R.T @ (Wt * Ra)
+        G[:n, ides] = -2.0 * R.T @ Wt
+        G[n : 2 * n, i1] = 2.0 * self.beta_s
+        G[2 * n :, i1] = 2.0 * self.alpha_s
+        self.G = G
+        # d g / d(penalty scale): direction in which the penalties grow with the ratio kept.
+        self.dg = np.zeros(nz)
+        self.dg[n : 2 * n] = 2.0 * self.beta_s
+        self.dg[2 * n :] = 2.0 * self.alpha_s
+        self.speed_obj = (R, Rv, Ra, Wt)
+
+        # Equality v_K = 0.
+        self.A = np.zeros((1, nz))
+        self.A[0, :n] = V[K]
+        B = np.zeros((1, p))
+        B[0, iv], B[0, ia] = -Vv[K], -Va[K]
+
+        # Inequalities l <= C z <= u; l = Lm theta, u = Um theta where finite.
+        crow: list[np.ndarray] = []
+        lrow: list[np.ndarray] = []
+        urow: list[np.ndarray] = []
+        lfin: list[bool] = []
+        ufin: list[bool] = []
+        kinds: list[str] = []
+
+        def add(c: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None, kind: str) -> None:
+            crow.append(c)
+            lrow.append(np.zeros(p) if lo is None else lo)
+            urow.append(np.zeros(p) if hi is None else hi)
+            lfin.append(lo is not None)
+            ufin.append(hi is not None)
+            kinds.append(kind)
+
+        def const(cv_: float, ca_: float, c1: float) -> np.ndarray:
+            t = np.zeros(p)
+            t[iv], t[ia], t[i1] = cv_, ca_, c1
+            return t
+
+        def zrow(u_part: np.ndarray | None = None) -> np.ndarray:
+            c = np.zeros(nz)
+            if u_part is not None:
+                c[:n] = u_part
+            return c
+
+        vmax = params.max_speed
+        for k in range(1, K):  # (5) at the boundaries
+            add(zrow(V[k]), const(-Vv[k], -Va[k], 0.0), const(-Vv[k], -Va[k], vmax), "speed")
+        for k in range(K):  # (5) at mid-interval
+            add(
+                zrow(Vm[k]), const(-Vmv[k], -Vma[k], 0.0), const(-Vmv[k], -Vma[k], vmax), "speed"
+            )
+        a_c = params.comfort_accel
+        for k in range(n):  # a_k - s_k <= a_c,  a_k + s_k >= -a_c
+            c = zrow()
+            c[k], c[n + k] = 1.0, -1.0
+            add(c, None, const(0.0, 0.0, a_c), "comfort")
+        for k in range(n):
+            c = zrow()
+            c[k], c[n + k] = 1.0, 1.0
+            add(c, const(0.0, 0.0, -a_c), None, "comfort")
+        for k in range(K):  # x_k - w_k <= x_obs,k
+            c = zrow(X[k + 1])
+            c[2 * n + k] = -1.0
+            hi = const(-Xv[k + 1], -Xa[k + 1], 0.0)
+            hi[3 + k] = 1.0
+            add(c, None, hi, "obstacle")
+        lo_a, hi_a = -params.safety_accel, params.safety_accel
+        if accel_bounds is not None:
+            lo_a, hi_a = max(lo_a, accel_bounds[0]), min(hi_a, accel_bounds[1])
+        self.accel_limits = (lo_a, hi_a)
+        for k in range(n):  # |a_k| <= a_max (and the vehicle's limits when bound to an env)
+            c = zrow()
+            c[k] = 1.0
+            add(c, const(0.0, 0.0, lo_a), const(0.0, 0.0, hi_a), "accel")
+        for k in range(n + K):  # s, w >= 0
+            c = zrow()
+            c[n + k] = 1.0
+            add(c, const(0.0, 0.0, 0.0), None, "slack")
+        if max_jerk is not None:  # |a_{k+1} - a_k| <= j_max h_k, as LexMPC when bound to an env
+            D = Aq[1:] - Aq[:-1]
+            Da = Aa[1:] - Aa[:-1]
+            for k in range(K):
+                jh = max_jerk * m.intervals[k]
+                add(zrow(D[k]), const(0.0, -Da[k], -jh), const(0.0, -Da[k], jh), "jerk")
+        self.C = np.array(crow)
+        self.kinds = np.array(kinds)
+        self.hard = np.isin(self.kinds, ("speed", "accel", "slack", "jerk"))
+        self.hard_idx = np.flatnonzero(self.hard)
+        self.C_hard = np.vstack([self.A, self.C[self.hard_idx]])
+        Lm, Um = np.array(lrow), np.array(urow)
+        self.lfin, self.ufin = np.array(lfin), np.array(ufin)
+        self.Lm, self.Um = Lm, Um
+        self.m = m_in = len(crow)
+        self.l_off = np.where(self.lfin, 0.0, -np.inf)
+        self.u_off = np.where(self.ufin, 0.0, np.inf)
+        # All QP vectors from theta with one product: [g; b; l; u] = D theta (+ inf offsets).
+        self.D = np.vstack([G, B, Lm, Um])
+        self.sl = (slice(0, nz), slice(nz, nz + 1), slice(nz + 1, nz + 1 + m_in),
+                   slice(nz + 1 + m_in, nz + 1 + 2 * m_in))
+        self.B = B
+        # Plan maps, stacked: [accel; speed; position; mid_speed] = M u + Mc [v0, a0].
+        self.plan_M = np.vstack([m.accel[0], m.speed[0], m.position[0], m.mid_speed[0]])
+        self.plan_c = np.vstack([
+            np.column_stack(m.accel[1:]), np.column_stack(m.speed[1:]),
+            np.column_stack(m.position[1:]), np.column_stack(m.mid_speed[1:]),
+        ])
+        self.plan_sl = np.cumsum([0, K + 1, K + 1, K + 1, K])
+
+        s = settings
+        qp = _PQP.dense.QP(nz, 1, m_in, False)
+        qs = qp.settings
+        qs.eps_abs = s.eps_abs
+        qs.eps_rel = 0.0
+        qs.max_iter = s.max_iter
+        qs.max_iter_in = s.max_iter_in
+        qs.verbose = False
+        qs.nb_iterative_refinement = 2
+        qs.default_mu_in = 1e-2
+        # proxsuite's infeasibility detection flags feasible problems of this family: off.
+        qs.eps_primal_inf = 1e-300
+        qs.eps_dual_inf = 1e-300
+        qs.initial_guess = _PQP.InitialGuess.NO_INITIAL_GUESS
+        self.qp = qp
+        self.initialised = False
+        n_check = int(self.lfin.sum() + self.ufin.sum()) + nz + 1
+        self.regions = _Regions(s.max_regions, n_check, nz, 1 + m_in, p)
+        self.zscale = 1.0 + 2.0 * max(self.alpha_s, self.beta_s)
+
+    # ---------------------------------------------------------------- data
+    def theta(self, v0: float, a0: float, vdes: float, x_obs: np.ndarray) -> np.ndarray:
+        th = np.empty(self.p)
+        th[0], th[1], th[2], th[-1] = v0, a0, vdes, 1.0
+        th[3:-1] = np.minimum(x_obs, self.far)
+        return th
+
+    def vectors(self, th: np.ndarray) -> tuple[np.ndarray, ...]:
+        d = self.D @ th
+        sg, sb, sl, su = self.sl
+        return d[sg], d[sb], d[sl] + self.l_off, d[su] + self.u_off
+
+    # ---------------------------------------------------------------- solve
+    def solve(self, th: np.ndarray) -> tuple[np.ndarray | None, str, str]:
+        """Solve at theta: (z or None, status, source).
+
+        status: ``"optimal"`` (KKT point verified here, active set certified for (11)),
+        ``"inaccurate"`` (hard constraints met, optimality not verified or not certified) or
+        ``"failed"`` (z is None: no finite point meeting the hard constraints).
+        source: ``"region"`` (theta in a cached critical region: exact warm start), ``"near"``
+        (warm start from the least violated region) or ``"cold"``.
+        """
+        g, b, l, u = self.vectors(th)
+        qp = self.qp
+        if not self.initialised:
+            qp.init(self.H, g, self.A, b, self.C, l, u)
+            self.initialised = True
+        else:
+            qp.update(g=g, b=b, l=l, u=u, update_preconditioner=False)
+        r, inside = self.regions.find(th, self.settings.region_tol)
+        if inside:
+            # The region's KKT solution is exact; proxsuite confirms it (0 iterations).
+            x0 = self.regions.X[r] @ th
+            yz = self.regions.Y[r] @ th
+            qp.settings.initial_guess = _PQP.InitialGuess.WARM_START
+            qp.solve(x0, yz[:1], yz[1:])
+            z = qp.results.x
+            if np.max(np.abs(z - x0)) <= 1e-6 and self._feasible(z, b, l, u):
+                status = "optimal" if self.regions.certified[r] else "inaccurate"
+                return x0, status, "region"
+        best: np.ndarray | None = None
+        attempts = ("near", "cold", "long") if r >= 0 else ("cold", "long")
+        for source in attempts:
+            if source == "near":
+                qp.settings.initial_guess = _PQP.InitialGuess.WARM_START
+                qp.solve(self.regions.X[r] @ th, *np.split(self.regions.Y[r] @ th, [1]))
+            elif source == "cold":
+                qp.settings.initial_guess = _PQP.InitialGuess.NO_INITIAL_GUESS
+                qp.solve()
+            else:  # rare stalls (primal residual ~1e-4 at the bound): continue much longer
+                if not qp.results.info.pri_res <= self.settings.stall_residual:
+                    break  # far from feasible: most likely an infeasible hard set
+                qp.settings.initial_guess = _PQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+                qp.settings.max_iter = self.settings.long_max_iter
+                try:
+                    qp.solve()
+                finally:
+                    qp.settings.max_iter = self.settings.max_iter
+            res = qp.results
+            z = res.x
+            if not np.all(np.isfinite(z)):
+                continue
+            # Never trust the solver's status. The KKT system of the active set its multipliers
+            # indicate gives the exact solution, verified by the region's inequalities (primal
+            # feasibility of every row, multiplier signs); that also polishes a solve stopped
+            # by the iteration bound.
+            exact, certified = self._add_region(z.copy(), res.z.copy(), th, l, u)
+            if exact is not None and self._feasible(exact, b, l, u):
+                return exact, ("optimal" if certified else "inaccurate"), source
+            if not self._feasible(z, b, l, u):
+                continue
+            if self._kkt_ok(z, res.y, res.z, g, l, u):
+                return z.copy(), "optimal", source
+            if best is None:
+                best = z.copy()
+        if best is not None:
+            return best, "inaccurate", attempts[-1]
+        return None, "failed", attempts[-1]
+
+    def _kkt_ok(self, z: np.ndarray, y: np.ndarray, zc: np.ndarray, g: np.ndarray,
+                l: np.ndarray, u: np.ndarray) -> bool:
+        """Stationarity, multiplier signs and complementarity of proxsuite's result."""
+        scale = 1.0 + float(np.max(np.abs(g)))
+        rd = self.H @ z + g + self.A[0] * y[0] + self.C.T @ zc
+        if not np.all(np.isfinite(rd)) or float(np.max(np.abs(rd))) > 1e-7 * scale:
+            return False
+        big = np.abs(zc) > 1e-9 * scale
+        if not np.any(big):
+            return True
+        cz = self.C[big] @ z
+        zb = zc[big]
+        bound = np.where(zb > 0, u[big], l[big])
+        if not np.all(np.isfinite(bound)):
+            return False  # a multiplier on an infinite bound
+        return bool(np.all(np.abs(zb * (bound - cz)) <= 1e-6 * scale))
+
+    def _feasible(self, z: np.ndarray, b: np.ndarray, l: np.ndarray, u: np.ndarray,
+                  tol: float | None = None) -> bool:
+        """Hard constraints within tol; obstacle and comfort rows are soft through w, s."""
+        tol = self.settings.feasibility_tol if tol is None else tol
+        cz = self.C_hard @ z
+        h = self.hard_idx
+        return bool(
+            abs(cz[0] - b[0]) <= tol
+            and np.all(cz[1:] >= l[h] - tol)
+            and np.all(cz[1:] <= u[h] + tol)
+        )
+
+    def _add_region(self, z: np.ndarray, dual: np.ndarray, th: np.ndarray, l: np.ndarray,
+                    u: np.ndarray) -> tuple[np.ndarray | None, bool]:
+        """Verify an approximate solution through the KKT system of its active set.
+
+        Returns the exact KKT solution of that active set at theta when it satisfies all the
+        optimality conditions (then its critical region is cached), else None; and whether the
+        active set is certified for every larger penalty scale, i.e. for (11) itself.
+        """
+        nz, p = self.nz, self.p
+        cz = self.C @ z
+        ztol = 1e-7 * self.zscale * 1e-3
+        cand = np.flatnonzero(np.abs(dual) > ztol)
+        upper = dual[cand] > 0
+        slack = np.where(upper, u[cand] - cz[cand], cz[cand] - l[cand])
+        keep = slack <= 1e-3  # loose: the region check below decides
+        cand, upper = cand[keep], upper[keep]
+        order = np.argsort(-np.abs(dual[cand]))
+        cand, upper = cand[order], upper[order]
+        # Linearly independent active rows (the equality first), by Gram-Schmidt.
+        Qb = np.zeros((nz, nz))
+        Qb[0] = self.A[0] / np.linalg.norm(self.A[0])
+        nb = 1
+        rows, sides = [], []
+        for i, up in zip(cand, upper, strict=True):
+            if nb == nz:
+                break
+            c = self.C[i]
+            v = c - (Qb[:nb] @ c) @ Qb[:nb]
+            nv = float(np.sqrt(v @ v))
+            if nv > 1e-9 * float(np.sqrt(c @ c)):
+                Qb[nb] = v / nv
+                nb += 1
+                rows.append(int(i))
+                sides.append(bool(up))
+        rows_a = np.array(rows, dtype=int)
+        sides_a = np.array(sides, dtype=bool)
+        E = np.vstack([self.A, self.C[rows_a]]) if rows else self.A
+        rhs = np.vstack([self.B, np.where(sides_a[:, None], self.Um[rows_a], self.Lm[rows_a])])
+        ne = E.shape[0]
+        KKT = np.zeros((nz + ne, nz + ne))
+        KKT[:nz, :nz] = self.H
+        KKT[:nz, nz:] = E.T
+        KKT[nz:, :nz] = E
+        RHS = np.zeros((nz + ne, p + 1))
+        RHS[:nz, :p] = -self.G
+        RHS[nz:, :p] = rhs
+        RHS[:nz, p] = -self.dg
+        try:
+            S = np.linalg.solve(KKT, RHS)
+        except np.linalg.LinAlgError:
+            return None, False
+        if not np.all(np.isfinite(S)):
+            return None, False
+        Xmap, Lam = S[:nz, :p], S[nz:, :p]
+        dX, dLam = S[:nz, p], S[nz:, p]
+        sign = np.where(sides_a, 1.0, -1.0)
+        # The region: inactive slacks >= 0 (all finite sides), multiplier signs.
+        CX = self.C @ Xmap
+        W = np.vstack([
+            CX[self.lfin] - self.Lm[self.lfin],
+            self.Um[self.ufin] - CX[self.ufin],
+            (sign[:, None] * Lam[1:]) / self.zscale,
+        ])
+        Y = np.zeros((1 + self.m, p))
+        Y[0] = Lam[0]
+        Y[1 + rows_a] = Lam[1:]
+        # Certificate: z and the active set stay optimal for every larger penalty scale.
+        certified = bool(
+            np.max(np.abs(dX), initial=0.0) <= 1e-7 * (1.0 + np.max(np.abs(Xmap @ th)))
+            and np.all(sign * dLam[1:] >= -1e-9 * self.zscale)
+        )
+        exact = Xmap @ th
+        # A KKT point of the active set that meets every condition at theta is the minimiser.
+        # Slacks within feasibility_tol are accepted (a degenerate stop, v = 0 at several
+        # half-points, may leave one dependent row at -1e-6 with the chosen basis); only
+        # regions valid to 1e-7 at their own theta are cached.
+        wt = W @ th
+        n_slack = W.shape[0] - len(rows)
+        if (
+            np.min(wt[:n_slack], initial=0.0) < -self.settings.feasibility_tol
+            or np.min(wt[n_slack:], initial=0.0) < -1e-7
+            or np.max(np.abs(exact - z)) > 1e-4
+        ):
+            return None, False
+        if np.min(wt, initial=0.0) >= -1e-7:
+            self.regions.add(W, Xmap, Y, certified)
+        return exact, certified
+
+    # ---------------------------------------------------------------- plan
+    def to_plan(self, z: np.ndarray, v0: float, a0: float, x_obs: np.ndarray, status: str,
+                t0: float) -> Plan:
+        n = self.n
+        allv = self.plan_M @ z[:n] + self.plan_c @ np.array([v0, a0])
+        i = self.plan_sl
+        accel, speed = allv[i[0] : i[1]], allv[i[1] : i[2]]
+        pos, mid = allv[i[2] : i[3]], allv[i[3] : i[4]]
+        return Plan(
+            times=self.motion.times.copy(),
+            accel=accel,
+            speed=speed,
+            position=pos,
+            mid_speed=mid,
+            comfort_slack=np.maximum(np.abs(accel[1:-1]) - self.params.comfort_accel, 0.0),
+            collision_slack=np.maximum(pos[1:] - x_obs, 0.0),
+            obstacle=x_obs.copy(),
+            status=status,
+            solve_time=time.perf_counter() - t0,
+            policy="weighted",
+            levels={},
+        )
+
+
+class WeightedMPC(ClosedLoopMPC):
+    """The paper's weighted QP (11) (Sec. V) as a planner and as a policy.
+
+    Args:
+        params: the bus constants (alpha, beta, gamma of (11) among them).
+        env: an env to drive (:meth:`predict`), as for :class:`controllers.mpc.LexMPC`.
+        lead_brake_decel: worst-case braking of a lead vehicle (m/s^2).
+        gap: distance kept to a lead vehicle (m).
+        stop_margin: distance kept to static obstacles and stop lines in closed loop (m).
+        replan_tolerance: in closed loop the previous plan is followed while the measured speed
+            (m/s) and acceleration (m/s^2) stay this close to it and the world is unchanged.
+        settings: numerical settings (:class:`WeightedSettings`).
+
+    Attributes:
+        stats: counts of plans by how they were obtained (``"region"``: exact warm start,
+            ``"cold"``: proxsuite from scratch, ``"fallback"``, ``"uncertified"``).
+    """
+
+    _env_hint = "WeightedMPC(env=env)"
+
+    def __init__(
+        self,
+        params: BusParams | None = None,
+        env: Any = None,
+        *,
+        lead_brake_decel: float = 6.0,
+        gap: float = 2.0,
+        stop_margin: float = 0.0,
+        replan_tolerance: float = 1e-3,
+        settings: WeightedSettings | None = None,
+    ) -> None:
+        self.policy = "weighted"
+        self.params = params or BusParams()
+        self.settings = settings or WeightedSettings()
+        self._qps: dict[tuple, _WeightedQP] = {}
+        self._fallback: LexMPC | None = None
+        self.stats = {"region": 0, "near": 0, "cold": 0, "long": 0, "fallback": 0, "inaccurate": 0}
+        self._init_closed_loop(env, lead_brake_decel, gap, stop_margin, replan_tolerance)
+
+    def _plan_policy(self, obstacle_is_person: bool) -> str:
+        return "weighted"
+
+    def _qp(self, first_interval: float | None) -> _WeightedQP:
+        """The QP of the grid with this first interval (built once per grid and env limits)."""
+        key0 = (first_interval, self._accel_bounds, self._max_jerk)
+        q = self._qps.get(key0)
+        if q is None:
+            intervals = interval_grid(self.params.T, self.params.N, first_interval)
+            key = (tuple(np.round(intervals, 9)), self._accel_bounds, self._max_jerk)
+            q = self._qps.get(key)
+            if q is None:
+                q = _WeightedQP(intervals, self.params, self._accel_bounds, self._max_jerk,
+                                self.settings)
+                self._qps[key] = q
+            if len(self._qps) < 4096:
+                self._qps[key0] = q
+        return q
+
+    def _fallback_plan(self, *args: Any, **kwargs: Any) -> Plan:
+        if self._fallback is None:
+            fb = LexMPC("strict", params=self.params, lead_brake_decel=self.lead_brake_decel,
+                        gap=self.gap)
+            fb._accel_bounds, fb._max_jerk = self._accel_bounds, self._max_jerk
+            self._fallback = fb
+        return self._fallback.plan(*args, **kwargs)
+
+    def plan(
+        self,
+        speed: float,
+        accel: float,
+        desired_speed: float,
+        obstacle: float | None = None,
+        *,
+        stop_line: float | None = None,
+        lead: LeadVehicle | None = None,
+        obstacle_is_person: bool = False,
+        first_interval: float | None = None,
+        initial_guess: np.ndarray | None = None,
+    ) -> Plan:
+        """Solve QP (11) from the current state.
+
+        Args:
+            speed: v_0 (m/s); accel: a_0 (m/s^2); desired_speed: v_des (m/s).
+            obstacle: distance (m) from the bus front to a static obstacle ahead, or None.
+            stop_line: distance (m) to a stop line (red light, bus stop), or None.
+            lead: a lead vehicle, constrained under the worst-case braking assumption.
+            obstacle_is_person: ignored ((11) weighs every obstacle alike); accepted so that the
+                shared closed loop can pass it.
+            first_interval: time to the next grid point (s) in (0, T]; None for the paper's grid.
+            initial_guess: accelerations a_1..a_{K-1}; unused (the warm start is the cached
+                active set's exact solution, see the module docstring), accepted for the API.
+        """
+        t0 = time.perf_counter()
+        v0 = _finite("speed", speed)
+        a0 = _finite("accel", accel)
+        vdes = _finite("desired_speed", desired_speed)
+        q = self._qp(first_interval)
+        x_obs = self.obstacle_bounds(q.motion.times, obstacle, stop_line, lead)
+        th = q.theta(v0, a0, vdes, x_obs)
+        z, status, source = q.solve(th)
+        if z is not None:
+            self.stats[source] += 1
+            if status != "optimal":
+                self.stats["inaccurate"] += 1
+            return q.to_plan(z, v0, a0, x_obs, status, t0)
+        self.stats["fallback"] += 1
+        fb = self._fallback_plan(v0, a0, vdes, obstacle, stop_line=stop_line, lead=lead,
+                                 first_interval=first_interval)
+        fb.status = "infeasible" if fb.status == "infeasible" else "fallback"
+        fb.policy = "weighted"
+        fb.levels = {}
+        fb.solve_time = time.perf_counter() - t0
+        return fb
