@@ -283,9 +283,7 @@ class LexMPC(ClosedLoopMPC):
         v0 = _finite("speed", speed)
         a0 = _finite("accel", accel)
         vdes = _finite("desired_speed", desired_speed)
-        policy = self.policy
-        if policy == "by_kind":
-            policy = "at_all_cost" if obstacle_is_person else "strict"
+        policy = self._plan_policy(obstacle_is_person)
         intervals = interval_grid(self.params.T, self.params.N, first_interval)
         f = self._formulation(policy, intervals)
         x_obs = self.obstacle_bounds(f.motion.times, obstacle, stop_line, lead)
