@@ -1,4 +1,4 @@
-"""A small lexicographic QP solver on proxsuite's dense QP.
+"""A small lexicographic QP solver: exact active-set levels (default) or proxsuite's dense QP.
 
 A lexicographic program (LexP) ranks objectives: level 1 is minimised first, level 2 is then
 minimised without degrading level 1, and so on (the paper's eq. (1), after Hoang & Wieber's
@@ -30,14 +30,20 @@ How each solved level is fixed (so that later levels cannot degrade it):
   instead of a failure. Feasibility is decided from the computed violation, never from the QP
   solver's infeasibility flag (which is unreliable on these degenerate families).
 
-Speed: each level owns one proxsuite ``dense.QP`` object, created at its first use and afterwards
-only ``update``-d with new vectors (the matrices depend on the structure alone). Every level is
-warm-started at the current point (y = 0 in its null-space coordinates) with its duals of the
-previous solve. A level is skipped without any QP when it is trivially satisfied: zero violation
-at the current point, no remaining freedom, or (equality tasks) when the minimum-norm
-unconstrained correction is already feasible. Iterations are bounded; every QP result is checked
-here (feasibility of the fixed bands, no degradation of its own objective) and rejected if it
-fails, keeping the previous, feasible point (``status == "inaccurate"``).
+Speed: each level owns one QP object, created at its first use with the level's matrices (they
+depend on the structure alone) and afterwards given new vectors only. The default backend is the
+exact primal active-set method of :mod:`controllers.active_set`, started at the current point
+(y = 0 in the level's null-space coordinates, slacks at the current violation: always feasible)
+with the working set of its previous solve and of the previous equality level. Why not proxsuite
+by default: on these degenerate levels it needed 1e4-1e5 iterations (0.2-10 s per plan of the
+paper's figures), flagged feasible levels infeasible and stopped up to 4e-2 m/s^2 away from the
+optimum (see :mod:`controllers.active_set`); ``LexSettings(backend="proxsuite")`` keeps it
+available, warm-started with each level's previous duals and bounded in iterations. A level is
+skipped without any QP when it is trivially satisfied: zero violation at the current point, no
+remaining freedom, or (equality tasks) when the minimum-norm unconstrained correction is already
+feasible. Every QP result is checked here (feasibility of the fixed bands, no degradation of its
+own objective) and rejected if it fails, keeping the previous, feasible point
+(``status == "inaccurate"``).
 """
 
 from __future__ import annotations
