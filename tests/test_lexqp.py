@@ -728,10 +728,9 @@ def test_reused_solver_object_matches_fresh_objects(seed: int) -> None:
         a = shared.solve(level_data=d, **solve)
         b = LexQP(n, levels=levels, **problem).solve(level_data=d, **solve)
         # Within the 1e-9 bands of fixed levels the two may pick different points, and later
-        # levels amplify that by their multipliers (up to ~1e4 seen). Worse, a warm-started
-        # level QP treats hinted rows within ~1e-9 of their bound as active and so loses the
-        # band altogether (test_active_set.test_hint_row_near_but_not_at_its_bound_...): seen
-        # 1.6e-6 relative on one level in 800 random hierarchies. Hence 1e-5, not round-off.
-        np.testing.assert_allclose(a.z, b.z, atol=1e-4)
+        # levels amplify that by their multipliers (up to ~1e4 seen). Hinted rows count as
+        # active only at their bound up to round-off (test_active_set.test_hint_row_near_but_
+        # not_at_its_bound_...); with that, 300 random hierarchies agree to 1e-7 relative.
+        np.testing.assert_allclose(a.z, b.z, atol=1e-5)
         np.testing.assert_allclose([lv.value for lv in a.levels],
-                                   [lv.value for lv in b.levels], rtol=1e-5, atol=1e-6)
+                                   [lv.value for lv in b.levels], rtol=1e-7, atol=1e-8)
