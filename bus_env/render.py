@@ -41,7 +41,10 @@ class BusRenderer:
         import pygame
 
         self._pg = pygame
-        pygame.init()
+        # Only what drawing needs: pygame.init() would also open the audio mixer (ALSA noise on
+        # headless machines).
+        pygame.display.init()
+        pygame.font.init()
         self.width, self.height = width, height
         self.view_behind, self.view_ahead = view_behind, view_ahead
         self.human = human
