@@ -158,7 +158,7 @@ class BusDecelEnv(gym.Env):
 
     ## Observation Space
 
-    `Box(low, high, (25,), float32)` with named fields (`env.unwrapped.observation_fields`;
+    `Box(low, high, (28,), float32)` with named fields (`env.unwrapped.observation_fields`;
     read them with `bus_env.observation.ObservationView`, never by hard-coded index):
 
     - `time` (s) since the episode started;
@@ -176,7 +176,9 @@ class BusDecelEnv(gym.Env):
     - `light_is_amber`, `stop_is_terminal`, `dwell_remaining` (s): more about light and stop;
     - `accel_command` (m/s^2): the commanded acceleration (differs from `accel` by the
       actuator offset and delay, Sec. VI); `jerk` (m/s^3): the last commanded jerk;
-    - `position` (m): the bus front along the route.
+    - `position` (m): the bus front along the route;
+    - `pedestrian2_present`, `pedestrian2_distance` (m), `pedestrian2_time_to_step_in` (s): the
+      pedestrian after the next one (beyond the paper's next-pedestrian heuristic).
 
     ## Rewards
 
@@ -566,12 +568,12 @@ class BusDecelEnv(gym.Env):
         x = dyn.position
         t = self._time
         (o_p, o_d, o_v, o_a, o_pers, o_veh, s_p, s_d, l_p, l_d, l_red, l_ttc, p_p, p_d, p_t,
-         l_amb, s_term, dwell) = world.observe(t, x)
+         l_amb, s_term, dwell, q_p, q_d, q_t) = world.observe(t, x)
         if l_ttc > self._ttc_cap:
             l_ttc = self._ttc_cap
         self._pack(self._buffer, 0, t, dyn.speed, dyn.accel, self._v_des, o_p, o_d, o_v, o_a,
                    o_pers, o_veh, s_p, s_d, l_p, l_d, l_red, l_ttc, p_p, p_d, p_t, l_amb, s_term,
-                   dwell, dyn.accel_command, self._last_jerk, x)
+                   dwell, dyn.accel_command, self._last_jerk, x, q_p, q_d, q_t)
         return self._obs.copy()
 
     # ------------------------------------------------------------------ rendering

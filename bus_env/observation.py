@@ -47,6 +47,11 @@ FIELD_DOCS: dict[str, str] = {
                      "actuator offset and the jerk still in the delay line (Sec. VI)",
     "jerk": "jerk commanded by the last action (m/s^3)",
     "position": "bus front position along the route (m)",
+    "pedestrian2_present": "1 if a second pedestrian waits (or walks) behind the next one",
+    "pedestrian2_distance": "bus front to that second pedestrian (m); R if none",
+    "pedestrian2_time_to_step_in": "time the second pedestrian needs to be in the lane (s); "
+                                   "0 if none. Beyond the paper's next-pedestrian heuristic "
+                                   "(Sec. VII): one hidden behind the next may already walk",
 }
 
 OBSERVATION_FIELDS: tuple[str, ...] = tuple(FIELD_DOCS)
@@ -123,6 +128,9 @@ def observation_bounds(*, time_limit: float, top_speed: float, accel_low: float,
         "accel_command": (accel_command_low, accel_command_high),
         "jerk": (-jerk, jerk),
         "position": (0.0, route_length),
+        "pedestrian2_present": (0.0, 1.0),
+        "pedestrian2_distance": (0.0, R),
+        "pedestrian2_time_to_step_in": (0.0, step_in_time),
     }
     low = np.array([b[f][0] for f in OBSERVATION_FIELDS], dtype=np.float32)
     high = np.array([b[f][1] for f in OBSERVATION_FIELDS], dtype=np.float32)

@@ -542,8 +542,8 @@ class World:
         """What the sensors see at time ``t`` (s) from bus front ``x`` (m).
 
         Returns the observation fields from ``obstacle_present`` to ``pedestrian_time_to_step_in``
-        followed by ``light_is_amber``, ``stop_is_terminal``, ``dwell_remaining`` (see
-        :mod:`bus_env.observation`).
+        followed by ``light_is_amber``, ``stop_is_terminal``, ``dwell_remaining`` and the
+        ``pedestrian2_*`` fields (see :mod:`bus_env.observation`).
         """
         R = self.sensor_range
         # nearest obstacle: static ones and the lead vehicle's rear
@@ -600,24 +600,24 @@ class World:
             s_d = R
         elif s_d < -self.stop_tolerance:  # only after overshooting the terminal (episode ends)
             s_d = -self.stop_tolerance
-        # next pedestrian on the sidewalk (waiting or walking) ahead
-        p_present = 0.0
-        p_d = R
-        p_time = 0.0
+        # the next two pedestrians on the sidewalk (waiting or walking) ahead
+        seen: list[tuple[float, float]] = []
         peds = self.pedestrians
         i = self._ped_i
         n = len(peds)
-        while i < n:
+        while i < n and len(seen) < 2:
             p = peds[i]
             d = p.position - x
             if d > R:
                 break
             if d >= 0.0 and (p.state == "waiting" or p.state == "walking"):
-                p_present, p_d, p_time = 1.0, d, p.remaining(t)
-                break
+                seen.append((d, p.remaining(t)))
             i += 1
+        p_present, (p_d, p_time) = (1.0, seen[0]) if seen else (0.0, (R, 0.0))
+        q_present, (q_d, q_time) = (1.0, seen[1]) if len(seen) > 1 else (0.0, (R, 0.0))
         return (o_present, o_d, o_v, o_a, o_person, o_vehicle, s_present, s_d, l_present, l_d,
-                l_red, l_ttc, p_present, p_d, p_time, l_amber, s_terminal, dwell_remaining)
+                l_red, l_ttc, p_present, p_d, p_time, l_amber, s_terminal, dwell_remaining,
+                q_present, q_d, q_time)
 
     # ----------------------------------------------------------------- step
     def step(self, t0: float, dt: float, x0: float, v0: float, segments: Sequence[Segment],

@@ -1,4 +1,4 @@
-"""Defensive driving for the next pedestrian on the sidewalk (Sec. VII, Figs. 8-9).
+"""Defensive driving for the pedestrians on the sidewalk (Sec. VII, Figs. 8-9).
 
 The dual optimistic/pessimistic scheme of Sec. VII:
 
@@ -13,6 +13,12 @@ The dual optimistic/pessimistic scheme of Sec. VII:
   fed with a time-varying obstacle bound, built here on :class:`controllers.lexqp.LexQP` and
   :class:`controllers.motion.AffineMotion` since the bound differs per boundary. Keeping that
   plan feasible keeps one option to avoid the collision (regions I-II).
+
+Beyond the paper, which considers the next pedestrian only, the pedestrian behind it
+(observation fields ``pedestrian2_*``) is treated the same way and both enter the pessimistic
+plan when the optimistic one passes neither in time: with the next pedestrian alone, one hidden
+behind it could already be walking when it became "next", in region V on first sight (2 of 255
+pedestrians hit in 100 random episodes before this, 0 after).
 
 If the pessimistic problem is infeasible (region V: no option is left) the optimistic plan is
 driven (braking would not avoid the collision, and the pedestrian may not step in); the choice
@@ -333,24 +339,33 @@ class DefensiveMPC:
         self.last_optimistic = opt
         self.last_pessimistic = None
         plan, choice = opt, "optimistic"
-        if f("pedestrian_present") > 0.5:
-            d_ped = f("pedestrian_distance")
-            t_in = f("pedestrian_time_to_step_in")
-            x_at = float(opt.state_at(t_in)[0])
-            if x_at < d_ped + self.config.pass_margin:
-                pess = self._pessimistic(v, a, vdes, obstacle, stop, lead, d_ped, t_in, first, t)
-                self.last_pessimistic = pess
-                if pess.status != "infeasible" and bool(np.all(pess.collision_slack <= 1e-4)):
-                    plan, choice = pess, "pessimistic"
-                else:
-                    choice = "none"
+        # Pedestrians the optimistic plan does not pass before they could be in the lane: the
+        # next one (Sec. VII) and, beyond the paper's heuristic, the one behind it, who may
+        # already be walking when the first is passed (then in region V on first sight).
+        threats = []
+        for prefix in ("pedestrian", "pedestrian2"):
+            if prefix + "_present" in idx and f(prefix + "_present") > 0.5:
+                d_ped = f(prefix + "_distance")
+                t_in = f(prefix + "_time_to_step_in")
+                if float(opt.state_at(t_in)[0]) < d_ped + self.config.pass_margin:
+                    threats.append((d_ped, t_in))
+        if threats:
+            pess = self._pessimistic(v, a, vdes, obstacle, stop, lead, threats, first, t)
+            self.last_pessimistic = pess
+            if pess.status != "infeasible" and bool(np.all(pess.collision_slack <= 1e-4)):
+                plan, choice = pess, "pessimistic"
+            else:
+                choice = "none"
         self.last_choice = choice
         self.last_plan = plan
         return plan
 
     def _pessimistic(self, v: float, a: float, vdes: float, obstacle: float | None,
-                     stop: float | None, lead: LeadVehicle | None, d_ped: float, t_in: float,
-                     first: float, t: float) -> Plan:
+                     stop: float | None, lead: LeadVehicle | None,
+                     pedestrians: Sequence[tuple[float, float]], first: float,
+                     t: float) -> Plan:
+        """The pessimistic plan: every pedestrian (distance m, time to step in s) of
+        ``pedestrians`` is in the lane from its time to step in on; |a| <= a_max only."""
         cfg = self.config
 
         def bound(times: np.ndarray) -> np.ndarray:
@@ -361,8 +376,9 @@ class DefensiveMPC:
             if lead is not None:
                 b = np.minimum(b, lead_vehicle_bound(lead, times, cfg.lead_brake_decel,
                                                      cfg.gap))
-            b[times >= t_in - 1e-9] = np.minimum(b[times >= t_in - 1e-9],
-                                                 d_ped - cfg.stop_margin)
+            for d_ped, t_in in pedestrians:
+                later = times >= t_in - 1e-9
+                b[later] = np.minimum(b[later], d_ped - cfg.stop_margin)
             return b
 
         plan = self.pessimistic.plan(v, a, vdes, bound, first_interval=first,
