@@ -156,3 +156,24 @@ def test_pedestrians_who_step_in_are_not_hit(seed: int, goal: float) -> None:
         done = term or trunc or info["position"] >= goal
     assert not info["collision"]
     assert info["position"] >= goal
+
+
+def test_pedestrian_hidden_behind_the_next_one_is_not_hit() -> None:
+    """Seed 9: a second pedestrian, already walking while the first is passed, became "next"
+    in region V when only the next pedestrian was observed (and was hit); with the second one
+    observed (``pedestrian2_*``) the bus keeps an option for both."""
+    env = gym.make("bus_env:BusDecel-v0", config=PEDESTRIAN_CONFIG)
+    ctrl = DefensiveMPC(env=env)
+    obs, _ = env.reset(seed=9)
+    view = env.unwrapped.observation_view
+    goal = env.unwrapped.scenario.route_length - 40.0
+    saw_two = False
+    done = False
+    info: dict = {}
+    while not done:
+        saw_two = saw_two or view.decode(obs)["pedestrian2_present"] > 0.5
+        action, _ = ctrl.predict(obs)
+        obs, _, term, trunc, info = env.step(action)
+        done = term or trunc or info["position"] >= goal
+    assert saw_two
+    assert not info["collision"]
