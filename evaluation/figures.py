@@ -24,6 +24,7 @@ import numpy as np
 import bus_env  # noqa: F401  (registers BusDecel-v0)
 from controllers.mpc import LexMPC
 from controllers.plan import Plan
+from controllers.weighted import WeightedMPC
 
 
 @dataclass(frozen=True)
@@ -55,8 +56,6 @@ PAPER_FIGURES: tuple[PaperFigure, ...] = (
 def make_controller(policy: str, env: Any = None) -> Any:
     """LexMPC for a LexP policy, WeightedMPC for ``"weighted"``."""
     if policy == "weighted":
-        from controllers.weighted import WeightedMPC
-
         return WeightedMPC(env=env)
     return LexMPC(policy, env=env)
 
@@ -129,12 +128,6 @@ def paper_figures(out: Path, closed: bool = True,
     """Write Figs. 2-6 to ``out``; returns the files written."""
     written = []
     for fig in PAPER_FIGURES:
-        if fig.policy == "weighted":
-            try:
-                import controllers.weighted  # noqa: F401
-            except ImportError:
-                progress(f"skipped Fig. {fig.number}: controllers.weighted is not available")
-                continue
         plan = open_loop(fig)
         run = closed_loop(fig) if closed else None
         path = plot_figure(fig, plan, run, out / f"paper-fig{fig.number}.png")

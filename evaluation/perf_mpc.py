@@ -146,18 +146,14 @@ def run_mpc_benchmark(n_states: int = 1000, n_cvxpy: int = 100, seed: int = 0,
                       progress: bool = True) -> list[dict[str, Any]]:
     """Time LexMPC strict/at_all_cost, WeightedMPC and their cvxpy versions; one row each."""
     from controllers.mpc import LexMPC
+    from controllers.weighted import WeightedMPC
 
     states = random_states(n_states, seed)
     rows: list[dict[str, Any]] = []
     ours: dict[str, tuple[np.ndarray, list[np.ndarray]]] = {}
     candidates: list[tuple[str, Any]] = [("strict", LexMPC("strict")),
-                                         ("at_all_cost", LexMPC("at_all_cost"))]
-    try:
-        from controllers.weighted import WeightedMPC
-
-        candidates.append(("weighted", WeightedMPC()))
-    except ImportError:  # pragma: no cover - until WeightedMPC lands
-        pass
+                                         ("at_all_cost", LexMPC("at_all_cost")),
+                                         ("weighted", WeightedMPC())]
     for name, ctrl in candidates:
         ctrl.plan(11.11, 0.0, 11.11, 30.0)  # build the cached structures outside the timing
         ms, plans = _time_calls(
@@ -177,9 +173,8 @@ def run_mpc_benchmark(n_states: int = 1000, n_cvxpy: int = 100, seed: int = 0,
         return rows
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
     sub = states[:n_cvxpy]
-    baselines = [("strict", CvxpyLexMPC("strict")), ("at_all_cost", CvxpyLexMPC("at_all_cost"))]
-    if "weighted" in ours:
-        baselines.append(("weighted", CvxpyWeightedMPC()))
+    baselines = [("strict", CvxpyLexMPC("strict")), ("at_all_cost", CvxpyLexMPC("at_all_cost")),
+                 ("weighted", CvxpyWeightedMPC())]
     for name, base in baselines:
         base.plan(11.11, 0.0, 11.11, 30.0)
         ms, accels = _time_calls(
