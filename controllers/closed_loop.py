@@ -18,13 +18,13 @@ can surprise the plan; ``gap`` metres are kept to it in addition (:meth:`obstacl
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from controllers.motion import interval_grid
+from controllers.motion import interval_grid, time_to_grid_point
 from controllers.plan import Plan
 
 
@@ -63,6 +63,28 @@ def _finite(name: str, value: float) -> float:
 #: hair past it, and the env counts a contact closer than 1 mm as no crossing (its
 #: ``contact_tolerance``). Plans made without an env use 1e-6 (``feasibility_tolerance``).
 CLOSED_LOOP_FEASIBILITY_TOLERANCE = 1e-3
+
+
+def world_from_observation(field: Callable[[str], float],
+                           stop_margin: float = 0.0) -> dict[str, Any]:
+    """Desired speed and obstacles read from observation fields (``field(name)``), as keyword
+    arguments of the MPCs' ``plan()``: a static obstacle or stop line at its distance minus
+    ``stop_margin`` (m), a lead vehicle with its motion, and whether the obstacle is a person.
+    Distances below 0 (a bus standing a hair past an obstacle or stop line) read as 0."""
+    obstacle = stop = None
+    lead = None
+    is_person = False
+    if field("obstacle_present") > 0.5:
+        d = max(field("obstacle_distance"), 0.0)
+        if field("obstacle_is_vehicle") > 0.5:
+            lead = LeadVehicle(d, field("obstacle_speed"), field("obstacle_accel"))
+        else:
+            obstacle = d - stop_margin
+            is_person = field("obstacle_is_person") > 0.5
+    if field("stop_present") > 0.5:
+        stop = max(field("stop_distance"), 0.0) - stop_margin
+    return {"desired_speed": field("desired_speed"), "obstacle": obstacle, "stop_line": stop,
+            "lead": lead, "obstacle_is_person": is_person}
 
 
 class ClosedLoopMPC:
@@ -155,27 +177,7 @@ class ClosedLoopMPC:
 
     def _world_from_observation(self, obs: np.ndarray) -> dict[str, Any]:
         """Desired speed and obstacles of one observation, as keyword arguments of plan()."""
-        f = self._field
-        obstacle = stop = None
-        lead = None
-        is_person = False
-        if f(obs, "obstacle_present") > 0.5:
-            # Touching (or, by round-off, a hair past) an obstacle the bus stands at: 0.
-            d = max(f(obs, "obstacle_distance"), 0.0)
-            if f(obs, "obstacle_is_vehicle") > 0.5:
-                lead = LeadVehicle(d, f(obs, "obstacle_speed"), f(obs, "obstacle_accel"))
-            else:
-                obstacle = d - self.stop_margin
-                is_person = f(obs, "obstacle_is_person") > 0.5
-        if f(obs, "stop_present") > 0.5:
-            stop = max(f(obs, "stop_distance"), 0.0) - self.stop_margin
-        return {
-            "desired_speed": f(obs, "desired_speed"),
-            "obstacle": obstacle,
-            "stop_line": stop,
-            "lead": lead,
-            "obstacle_is_person": is_person,
-        }
+        return world_from_observation(lambda name: self._field(obs, name), self.stop_margin)
 
     def _still_valid(
         self, plan: Plan, elapsed: float, obs: np.ndarray, world: dict[str, Any]
@@ -226,10 +228,7 @@ class ClosedLoopMPC:
                 self._offset = elapsed
                 return plan
         T = self.params.T
-        phase = t - math.floor(t / T + 1e-9) * T
-        first = T - phase
-        if first <= 1e-6 * T:
-            first = T
+        first = time_to_grid_point(t, T)
         guess = None
         intervals = interval_grid(T, self.params.N, first)
         if plan is not None and self._last_time is not None:

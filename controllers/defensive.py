@@ -38,8 +38,9 @@ from typing import Any
 import numpy as np
 
 from bus_env.params import BusParams
+from controllers.closed_loop import world_from_observation
 from controllers.lexqp import Level, LexQP, LexSettings
-from controllers.motion import AffineMotion, interval_grid
+from controllers.motion import AffineMotion, interval_grid, time_to_grid_point
 from controllers.mpc import POLICIES, LeadVehicle, LexMPC, lead_vehicle_bound
 from controllers.plan import Plan
 
@@ -314,24 +315,11 @@ class DefensiveMPC:
             return float(obs[idx[name]])
 
         t = f("time")
-        T = self.params.T
-        phase = t - math.floor(t / T + 1e-9) * T
-        first = T - phase
-        if first <= 1e-6 * T:
-            first = T
-        obstacle = stop = None
-        lead = None
-        is_person = False
-        if f("obstacle_present") > 0.5:
-            d = f("obstacle_distance")
-            if f("obstacle_is_vehicle") > 0.5:
-                lead = LeadVehicle(d, f("obstacle_speed"), f("obstacle_accel"))
-            else:
-                obstacle = d
-                is_person = f("obstacle_is_person") > 0.5
-        if f("stop_present") > 0.5:
-            stop = f("stop_distance")
-        v, a, vdes = f("speed"), f("accel"), f("desired_speed")
+        first = time_to_grid_point(t, self.params.T)
+        world = world_from_observation(f)
+        obstacle, stop, lead = world["obstacle"], world["stop_line"], world["lead"]
+        is_person = world["obstacle_is_person"]
+        v, a, vdes = f("speed"), f("accel"), world["desired_speed"]
         opt = self.optimistic_env.plan(v, a, vdes, obstacle, stop_line=stop, lead=lead,
                                        obstacle_is_person=is_person, first_interval=first,
                                        initial_guess=self._guess("opt", t, first))

@@ -17,6 +17,7 @@ the terminal constraint (6). Every quantity q is returned as ``q = Q u + q_v v_0
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,3 +98,14 @@ def interval_grid(T: float, N: int, first: float | None = None) -> np.ndarray:
     if not 0.0 < first < T:
         raise ValueError(f"first interval must be in (0, {T}], got {first}")
     return np.concatenate([[first], np.full(N, float(T))])
+
+
+def time_to_grid_point(t: float, T: float) -> float:
+    """Time (s) from ``t`` to the next point of the absolute grid k*T, in (0, T].
+
+    At a grid point (up to round-off of the float32 ``time`` observation) it is T: the first
+    interval of :func:`interval_grid` then has full length.
+    """
+    phase = t - math.floor(t / T + 1e-9) * T
+    first = T - phase
+    return T if first <= 1e-6 * T else first

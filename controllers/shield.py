@@ -69,7 +69,7 @@ import numpy as np
 
 from bus_env.params import BusParams
 from controllers.lexqp import Level, LexQP, LexSettings
-from controllers.motion import AffineMotion
+from controllers.motion import AffineMotion, time_to_grid_point
 from controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
 
 MODES = ("project", "override")
@@ -678,8 +678,7 @@ def random_policy_benchmark(episodes: int = 300, shielded: bool = True, seed: in
             if key is None or any(abs(key - k) < 1e-3 for k in appeared):
                 return
             t = float(inf["time"])
-            phase = t - math.floor(t / T + 1e-9) * T
-            first = T - phase if T - phase > 1e-6 * T else None
+            first = time_to_grid_point(t, T)
             appeared[key] = (inf["speed"], inf["accel"], float(o[index["desired_speed"]]),
                              key - inf["position"], first)
             res.obstacles += 1
