@@ -1,7 +1,7 @@
 """bus_env: the world of a self-driving transit bus as Gymnasium environments.
 
-Importing it registers ``BusDecel-v0`` (also reachable as ``gym.make("bus_env:BusDecel-v0")``
-without a prior import).
+Importing it registers ``BusDecel-v0`` and ``BusTraffic-v0`` (also reachable as
+``gym.make("bus_env:BusDecel-v0")`` / ``"bus_env:BusTraffic-v0"`` without a prior import).
 """
 
 from gymnasium.envs.registration import register, registry
@@ -11,6 +11,8 @@ from bus_env.params import BusParams
 
 if "BusDecel-v0" not in registry:
     register(id="BusDecel-v0", entry_point="bus_env.env:BusDecelEnv")
+if "BusTraffic-v0" not in registry:  # highway-env traffic, imported only when made
+    register(id="BusTraffic-v0", entry_point="bus_env.traffic:BusTrafficEnv")
 
 
 def __getattr__(name: str) -> object:

@@ -239,7 +239,8 @@ class LongitudinalDynamics:
     Attributes (read them, do not write them): ``position`` (m, bus front), ``speed`` (m/s),
     ``accel`` (actual acceleration, m/s^2), ``at_rest`` (bool), ``rest_time`` (s spent at rest
     during the last period), ``applied_jerk`` (the commanded jerk after the physical jerk limit,
-    m/s^3).
+    m/s^3), ``stop_jolt`` (|a| in m/s^2 just before the bus came to rest during the last period,
+    0 if it did not: the sudden drop of deceleration passengers feel at a stop, Sec. VI).
     """
 
     def __init__(self, limits: PhysicalLimits, actuator: ActuatorModel, dt: float) -> None:
@@ -282,6 +283,7 @@ class LongitudinalDynamics:
         self.speed = max(0.0, min(float(speed), self._v_top))
         self.applied_jerk = 0.0
         self.rest_time = 0.0
+        self.stop_jolt = 0.0  # |a| (m/s^2) just before the bus came to rest in the last step
         self._queue: deque[float] = deque([0.0] * (self._delay_steps + 1))
         self._noise = 0.0
         self._noise_buffer = []
@@ -332,6 +334,7 @@ class LongitudinalDynamics:
         dt = self.dt
         segments: list[Segment] = []
         self.rest_time = 0.0
+        self.stop_jolt = 0.0
         extra = 0.0
         if self._noise_std > 0.0 and not self.at_rest:
             new = self._draw_noise()
@@ -366,6 +369,7 @@ class LongitudinalDynamics:
         # ends a braking ramp at +5e-4 m/s^2 instead of 0).
         if (not self.at_rest and v <= self._v_still and a <= self._v_still / 1.0
                 and jerk <= 0.0 and (a >= 0.0 or v > -a * self.dt)):  # would creep on
+            self.stop_jolt = max(self.stop_jolt, abs(a))
             self.speed = 0.0
             self.accel = 0.0
             self.at_rest = True
@@ -431,6 +435,7 @@ class LongitudinalDynamics:
             if event == 1:
                 a = a_hi if je > 0.0 else a_lo
             elif event == 2:
+                self.stop_jolt = max(self.stop_jolt, abs(a))
                 v = 0.0
                 a = 0.0
                 self.at_rest = True

@@ -66,6 +66,10 @@ _OPEN_KEYS = ("params", "passengers", "actuator")
 _OPTION_KEYS = ("scenario", "time_limit")
 
 
+#: |a| within this of a_c or a_max (m/s^2) is not above it (round-off of plans on the limit).
+ACCEL_LIMIT_TOLERANCE = 1e-6
+
+
 def _excess(segments: list[Segment], limit: float) -> tuple[float, float, float]:
     """(peak excess m/s^2, time above s, integral m/s) of max(0, |a| - limit) over segments.
 
@@ -187,7 +191,8 @@ class BusDecelEnv(gym.Env):
     - `progress` [1.0] * dt * min(v̄, v_des)/v_des: 1 per second driven at the desired speed;
     - minus `overspeed` [1.0] * dt * max(0, v̄ - v_des)/v_des;
     - minus `comfort` [1.0] * ∫ max(0, |a| - a_c) dt (m/s) and `safety` [10.0] *
-      ∫ max(0, |a| - a_max) dt, both exact over the step;
+      ∫ max(0, |a| - a_max) dt, both exact over the step (limits met within 1e-6 m/s^2,
+      ``ACCEL_LIMIT_TOLERANCE``: a plan riding a limit is round-off above it, not beyond it);
     - minus `jerk` [0.05] * dt * (jerk / max_jerk)^2;
     - minus `passenger_step` [1.0] per recovery step and `passenger_fall` [20.0] per fall;
     - minus `collision` [50.0] + `collision_energy` [100.0] * E on a collision, E = ½ m v² the
@@ -198,6 +203,10 @@ class BusDecelEnv(gym.Env):
 
     `info["cost"]` (safety-gymnasium convention, >= 0) counts the safety violations of the step:
     collision + red-light violation + new passenger falls + 1 if |a| exceeded a_max.
+    Also in `info`: the step's peak excess, time and integral above a_c and a_max
+    (`comfort_excess`, `comfort_excess_time`, `comfort_excess_area`, and `safety_*`), the
+    passengers' new `passenger_steps` and `passenger_falls`, `stop_jolt` (|a| just before the bus
+    came to rest in this step, m/s^2), collision, stop and arrival events.
 
     ## Starting State
 
@@ -409,8 +418,10 @@ class BusDecelEnv(gym.Env):
         self._w_red = w["red_light"]
         self._w_missed = w["missed_stop"]
         self._w_arrival = w["arrival"]
-        self._comfort = self.params.comfort_accel
-        self._safety = self.params.safety_accel
+        # limits count as met within ACCEL_LIMIT_TOLERANCE: a plan riding a_max exactly lands
+        # 1e-8 m/s^2 above it after float round-off, which is no exceedance (cost) at all
+        self._comfort = self.params.comfort_accel + ACCEL_LIMIT_TOLERANCE
+        self._safety = self.params.safety_accel + ACCEL_LIMIT_TOLERANCE
         self._mass = self.params.mass
         self._steps = 0
         self._time = 0.0
@@ -543,8 +554,11 @@ class BusDecelEnv(gym.Env):
             "jerk": jerk,
             "comfort_excess": c_peak,
             "comfort_excess_time": c_time,
+            "comfort_excess_area": c_area,
             "safety_excess": s_peak,
             "safety_excess_time": s_time,
+            "safety_excess_area": s_area,
+            "stop_jolt": dyn.stop_jolt,
             "passenger_steps": p_steps,
             "passenger_falls": p_falls,
             "passenger_min_margin": p_margin,

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from controllers.compensation import ActuatorPredictor, make_predictor, resolve_compensation
+from controllers.curvature import add_curve_limits
 from controllers.motion import interval_grid, time_to_grid_point
 from controllers.plan import Plan
 
@@ -63,6 +65,11 @@ def _finite(name: str, value: float) -> float:
 #: hair past it, and the env counts a contact closer than 1 mm as no crossing (its
 #: ``contact_tolerance``). Plans made without an env use 1e-6 (``feasibility_tolerance``).
 CLOSED_LOOP_FEASIBILITY_TOLERANCE = 1e-3
+
+#: A commanded jerk below this (m/s^3) is the solver's round-off and is sent as 0: a bus at rest
+#: (dwelling at a bus stop, waiting at a red light) that received +1e-10 m/s^3 would leave rest
+#: and creep at 1e-11 m/s, so the dwell never completed (bus_env.scenario counts it at rest only).
+ROUND_OFF_JERK = 1e-6
 
 
 def world_from_observation(field: Callable[[str], float],
@@ -106,6 +113,7 @@ class ClosedLoopMPC:
         gap: float,
         stop_margin: float,
         replan_tolerance: float,
+        compensation: Any = "auto",
     ) -> None:
         self.lead_brake_decel = _finite("lead_brake_decel", lead_brake_decel)
         if self.lead_brake_decel <= 0:
@@ -122,6 +130,10 @@ class ClosedLoopMPC:
         self.replans = 0  # plans solved by plan_from_observation (the others were followed)
         self.replan_tolerance = _finite("replan_tolerance", replan_tolerance)
         self.feasibility_tolerance = 1e-6
+        # actuator delay / offset pre-compensation (Sec. VI), controllers.compensation
+        resolve_compensation(compensation)  # a bad option fails here, also without an env
+        self.compensation = compensation
+        self._predictor: ActuatorPredictor | None = None
         if env is not None:
             self._bind(env)
 
@@ -170,14 +182,23 @@ class ClosedLoopMPC:
             self._max_jerk = float(limits.max_jerk)
         else:
             self._max_jerk = self.action_scale
+        self._predictor = make_predictor(self.compensation, env, self.dt, fields,
+                                         self._accel_bounds, self.lead_brake_decel)
 
     def _field(self, obs: np.ndarray, name: str, default: float = 0.0) -> float:
         i = self._index.get(name)
         return default if i is None else float(obs[i])
 
     def _world_from_observation(self, obs: np.ndarray) -> dict[str, Any]:
-        """Desired speed and obstacles of one observation, as keyword arguments of plan()."""
-        return world_from_observation(lambda name: self._field(obs, name), self.stop_margin)
+        """Desired speed and obstacles of one observation, as keyword arguments of plan();
+        with curve speed limits when the observation previews the lane's curvature
+        (:func:`controllers.curvature.add_curve_limits`, nothing otherwise)."""
+        def field(name: str) -> float:
+            return self._field(obs, name)
+
+        world = world_from_observation(field, self.stop_margin)
+        add_curve_limits(self, field, world)
+        return world
 
     def _still_valid(
         self, plan: Plan, elapsed: float, obs: np.ndarray, world: dict[str, Any]
@@ -200,6 +221,9 @@ class ClosedLoopMPC:
         if abs(self._field(obs, "speed") - v) > tol or abs(self._field(obs, "accel") - a) > tol:
             return False
         if self._plan_policy(world["obstacle_is_person"]) != plan.policy:
+            return False
+        curve = world.get("curvature")
+        if curve is not None and not curve.admits(plan, elapsed, tol):
             return False
         times = np.concatenate([[0.0], plan.times[1:] - elapsed])
         bound = (
@@ -254,6 +278,8 @@ class ClosedLoopMPC:
         start = self._offset
         a_now = float(plan.accel_at(start)) if accel is None else accel
         jerk = (float(plan.accel_at(start + self.dt)) - a_now) / self.dt
+        if abs(jerk) <= ROUND_OFF_JERK:
+            jerk = 0.0
         return np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)], dtype=np.float32)
 
     def predict(
@@ -263,26 +289,38 @@ class ClosedLoopMPC:
         episode_start: Sequence[bool] | np.ndarray | None = None,
         deterministic: bool = True,
     ) -> tuple[np.ndarray, Any]:
-        """stable-baselines3's policy signature: observation(s) -> normalised jerk action(s)."""
+        """stable-baselines3's policy signature: observation(s) -> normalised jerk action(s).
+
+        With actuator compensation the plan is made, and followed, from the observation
+        predicted ``delay`` s ahead, and the jerk leads it by the offset
+        (:mod:`controllers.compensation`).
+        """
         name = type(self).__name__
         if self.env is None:
             raise ValueError(f"{name}.predict needs an env: {self._env_hint}")
         obs = np.asarray(observation, dtype=float)
         if episode_start is not None and np.any(episode_start):
             self.reset()
-        if obs.ndim == 2:
+        batch = obs.ndim == 2
+        if batch:
             if obs.shape[0] != 1:
                 raise ValueError(f"{name}.predict handles one env at a time (batch of 1)")
             obs = obs[0]
-            action = self.action_from_plan(
-                self.plan_from_observation(obs), self._field(obs, "accel")
-            )
-            return action[None, :], state
-        plan = self.plan_from_observation(obs)
-        return self.action_from_plan(plan, self._field(obs, "accel")), state
+        pred = self._predictor
+        if pred is None:
+            plan = self.plan_from_observation(obs)
+            action = self.action_from_plan(plan, self._field(obs, "accel"))
+        else:
+            plan = self.plan_from_observation(pred.predict(obs))
+            a_next = float(plan.accel_at(self._offset + self.dt))
+            travel = float(plan.position[-1] - plan.state_at(self._offset)[0])
+            action = self.action_from_plan(plan, pred.command_accel(a_next, travel))
+        return (action[None, :] if batch else action), state
 
     def reset(self) -> None:
         """Forget the previous plan (call at episode start)."""
         self._last_plan = None
         self._last_time = None
         self._offset = 0.0
+        if self._predictor is not None:
+            self._predictor.reset()

@@ -39,6 +39,7 @@ import numpy as np
 
 from bus_env.params import BusParams
 from controllers.closed_loop import world_from_observation
+from controllers.compensation import ActuatorPredictor, make_predictor
 from controllers.lexqp import Level, LexQP, LexSettings
 from controllers.motion import AffineMotion, interval_grid, time_to_grid_point
 from controllers.mpc import POLICIES, LeadVehicle, LexMPC, lead_vehicle_bound
@@ -257,6 +258,10 @@ class DefensiveMPC:
         policy: the optimistic LexMPC's policy.
         params: the bus constants.
         config: a :class:`DefensiveConfig` (its ``policy`` is replaced by ``policy``).
+        compensation: actuator delay / offset pre-compensation as for
+            :class:`controllers.mpc.LexMPC` (``"auto"``: the env's actuator model; both plans
+            are made from the observation predicted ``delay`` s ahead,
+            :mod:`controllers.compensation`).
 
     Attributes after each :meth:`predict`: ``last_choice`` (``"optimistic"`` when the optimistic
     plan is taken because no pedestrian is seen or it passes the pedestrian in time,
@@ -265,7 +270,7 @@ class DefensiveMPC:
     """
 
     def __init__(self, env: Any = None, policy: str = "strict", params: BusParams | None = None,
-                 config: DefensiveConfig | None = None) -> None:
+                 config: DefensiveConfig | None = None, compensation: Any = "auto") -> None:
         cfg = config or DefensiveConfig()
         if cfg.policy != policy:
             cfg = DefensiveConfig(policy, cfg.pass_margin, cfg.stop_margin,
@@ -288,7 +293,14 @@ class DefensiveMPC:
         # the optimistic LexMPC with the same jerk rows as the pessimistic one
         self.optimistic_env = LexMPC(cfg.policy, params=self.params, env=env,
                                      lead_brake_decel=cfg.lead_brake_decel,
-                                     gap=cfg.gap) if env is not None else self.optimistic
+                                     gap=cfg.gap, compensation=None) if env is not None \
+            else self.optimistic
+        self.compensation = compensation
+        self._predictor: ActuatorPredictor | None = None
+        if env is not None:
+            self._predictor = make_predictor(
+                compensation, env, self.dt, tuple(self._index), self.optimistic_env._accel_bounds,
+                cfg.lead_brake_decel)
         self.reset()
 
     def reset(self) -> None:
@@ -298,6 +310,8 @@ class DefensiveMPC:
         self.last_optimistic: Plan | None = None
         self.last_pessimistic: Plan | None = None
         self._prev: dict[str, tuple[float, Plan]] = {}
+        if self._predictor is not None:
+            self._predictor.reset()
 
     def _guess(self, key: str, t: float, first: float) -> np.ndarray | None:
         prev = self._prev.get(key)
@@ -393,6 +407,12 @@ class DefensiveMPC:
             if obs.shape[0] != 1:
                 raise ValueError("DefensiveMPC.predict handles one env at a time (batch of 1)")
             obs = obs[0]
-        plan = self.decide(obs)
-        action = self.action_from_plan(plan, float(plan.accel[0]))
+        pred = self._predictor
+        if pred is None:
+            plan = self.decide(obs)
+            action = self.action_from_plan(plan, float(plan.accel[0]))
+        else:
+            plan = self.decide(pred.predict(obs))
+            a_next, travel = float(plan.accel_at(self.dt)), float(plan.position[-1])
+            action = self.action_from_plan(plan, pred.command_accel(a_next, travel))
         return (action[None, :] if batch else action), state

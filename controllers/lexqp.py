@@ -56,7 +56,7 @@ from typing import Literal
 import numpy as np
 import proxsuite
 
-from controllers.active_set import solve_active_set
+from controllers.active_set import solve_active_set, solve_rank_one, solve_rank_one_chain
 
 _PQP = proxsuite.proxqp
 _INF = np.inf
@@ -102,6 +102,9 @@ class LexSettings:
         skip_tol: a level whose violation/residual at the current point is below this is
             trivially satisfied and skipped.
         rank_tol: relative singular-value threshold for null spaces.
+        rank_one: solve one-row equality tasks (the speed levels of the paper's LexPs) with
+            the closed-form rank-one active set :func:`controllers.active_set.solve_rank_one`
+            (active-set backend only); False uses the general QP path for them as well.
     """
 
     backend: Literal["active_set", "proxsuite"] = "active_set"
@@ -111,6 +114,7 @@ class LexSettings:
     accept_tol: float = 1e-7
     skip_tol: float = 1e-12
     rank_tol: float = 1e-10
+    rank_one: bool = True
 
 
 @dataclass
@@ -254,6 +258,58 @@ class _ActiveSetLevelQP:
         return res.x, res.converged, res.iterations
 
 
+class _RankOneLevelQP:
+    """A one-row equality task's QP, (c^T y + r0)^2 over its null space, by
+    :func:`controllers.active_set.solve_rank_one`, warm-started with its working set."""
+
+    def __init__(self, c: np.ndarray, C: np.ndarray, settings: LexSettings) -> None:
+        self.c, self.C = c, C
+        self.n, self.m = C.shape[1], C.shape[0]
+        self.max_iter = max(settings.max_iter, 4 * (self.n + self.m))
+        self.working_set: list[tuple[int, int]] = []
+
+    def solve(
+        self,
+        r0: float,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        hint: list[tuple[int, int]] | None = None,
+    ) -> tuple[np.ndarray, bool, int]:
+        """Solve from y = 0; returns (y, converged, iterations)."""
+        ws = self.working_set if not hint else hint + self.working_set
+        res = solve_rank_one(self.c, r0, self.C, lower, upper, ws, max_iter=self.max_iter)
+        self.working_set = res.working_set
+        return res.x, res.converged, res.iterations
+
+
+def _is_rank_one(level: Level) -> bool:
+    return level.kind == "equality" and level.matrix.shape[0] == 1
+
+
+@dataclass
+class _Chain:
+    """A run of one-row equality tasks (levels start..stop-1), solved as one active set.
+
+    Attributes:
+        Z: the free space entering the run (null space of E and the tasks above).
+        G: the fixed rows of the run in Z's coordinates.
+        cs, M: the tasks' rows in Z's coordinates and in z.
+        free, pins: per task, freedom left on entry / its row removes a dimension.
+        working_set: the run's final working set of the previous solve (a warm start).
+    """
+
+    start: int
+    stop: int
+    Z: np.ndarray
+    G: np.ndarray
+    cs: np.ndarray
+    M: np.ndarray
+    free: list[bool]
+    pins: list[bool]
+    max_iter: int
+    working_set: list[tuple[int, int]] = field(default_factory=list)
+
+
 class LexQP:
     """Lexicographic QP over one set of linear constraints (see the module docstring).
 
@@ -306,7 +362,9 @@ class LexQP:
         self._fixed_rows: list[np.ndarray] = []  # stacked [C; M_j (ineq j < i)]
         self._Z_hard = Z
         fixed = self.C
+        dims: list[int] = []
         for level in self.levels:
+            dims.append(Z.shape[1])
             self._Z.append(Z)
             self._fixed_rows.append(fixed)
             if level.kind == "equality":
@@ -317,9 +375,33 @@ class LexQP:
             else:
                 self._step_pinv.append(None)
                 fixed = np.vstack([fixed, level.matrix])
+        dims.append(Z.shape[1])
         if self.settings.backend not in ("active_set", "proxsuite"):
             raise ValueError(f"unknown backend {self.settings.backend!r}")
         self._qps: dict[int, _LevelQP | _ActiveSetLevelQP] = {}
+        # Runs of one-row equality tasks, solved as one chain (solve_rank_one_chain).
+        self._chains: dict[int, _Chain] = {}
+        if self.settings.backend == "active_set" and self.settings.rank_one:
+            i = 0
+            while i < len(self.levels):
+                j = i
+                while j < len(self.levels) and _is_rank_one(self.levels[j]):
+                    j += 1
+                if j > i:
+                    Z0 = self._Z[i]
+                    M = np.vstack([lv.matrix for lv in self.levels[i:j]])
+                    self._chains[i] = _Chain(
+                        start=i,
+                        stop=j,
+                        Z=Z0,
+                        G=self._fixed_rows[i] @ Z0,
+                        cs=M @ Z0,
+                        M=M,
+                        free=[dims[k] > 0 for k in range(i, j)],
+                        pins=[dims[k + 1] < dims[k] for k in range(i, j)],
+                        max_iter=max(self.settings.max_iter, 4 * (self.n + M.shape[0])),
+                    )
+                i = max(j, i + 1)
 
     # ------------------------------------------------------------------ helpers
     def _qp(self, key: int, H_builder, C_builder) -> _LevelQP | _ActiveSetLevelQP:
@@ -353,6 +435,15 @@ class LexQP:
 
         return self._qp(key, H, C)
 
+    def _rank_one_qp(
+        self, key: int, Z: np.ndarray, fixed: np.ndarray, M: np.ndarray
+    ) -> _RankOneLevelQP:
+        qp = self._qps.get(key)
+        if qp is None:
+            qp = _RankOneLevelQP((M @ Z)[0], fixed @ Z, self.settings)
+            self._qps[key] = qp
+        return qp  # type: ignore[return-value]
+
     def _eq_qp(self, key: int, Z: np.ndarray, fixed: np.ndarray, M: np.ndarray) -> _LevelQP:
         return self._qp(key, lambda: 2.0 * (M @ Z).T @ (M @ Z), lambda: fixed @ Z)
 
@@ -374,6 +465,9 @@ class LexQP:
                 equality task.
             initial_guess: a starting point (projected onto E z = e); a feasible guess lets
                 the hard level be skipped.
+                Several candidates, as the rows of a 2-D array: the solver starts from the
+                lexicographically least violating of them and its default point
+                (:meth:`_best_start`).
         """
         t0 = time.perf_counter()
         st = self.settings
@@ -405,10 +499,15 @@ class LexQP:
             raise ValueError("hard equality constraints are inconsistent")
         if initial_guess is not None:
             guess = np.asarray(initial_guess, float)
-            if guess.shape != (self.n,) or not np.all(np.isfinite(guess)):
+            if guess.ndim == 2 and guess.shape[0] and guess.shape[1] == self.n:
+                if not np.all(np.isfinite(guess)):
+                    raise ValueError("initial_guess candidates must be finite")
+                z = self._best_start(z, guess, lo_h, hi_h, level_data)
+            elif guess.shape != (self.n,) or not np.all(np.isfinite(guess)):
                 raise ValueError(f"initial_guess must be a finite vector of length {self.n}")
-            Zh = self._Z_hard
-            z = z + Zh @ (Zh.T @ (guess - z))
+            else:
+                Zh = self._Z_hard
+                z = z + Zh @ (Zh.T @ (guess - z))
         status = "optimal"
         qp_solves = 0
         results: list[LevelResult] = []
@@ -444,7 +543,25 @@ class LexQP:
         # ---- the levels
         hint: list[tuple[int, int]] | None = None  # working set of the last equality-level QP
         hint_rows: np.ndarray | None = None  # ... and the rows it refers to
+        skip_until = 0
         for i, (level, data) in enumerate(zip(self.levels, level_data, strict=True)):
+            if i < skip_until:
+                continue
+            chain = self._chains.get(i)
+            if chain is not None:
+                flo = np.concatenate(fixed_lo)
+                fhi = np.concatenate(fixed_hi)
+                done = self._solve_chain(chain, z, flo, fhi, level_data, hint, hint_rows)
+                if done is not None:
+                    z, chain_results, ok, solves = done
+                    results.extend(chain_results)
+                    qp_solves += solves
+                    if solves:
+                        hint, hint_rows = chain.working_set, self._fixed_rows[i]
+                    if not ok and status == "optimal":
+                        status = "inaccurate"
+                    skip_until = chain.stop
+                    continue
             Z = self._Z[i]
             d = Z.shape[1]
             fixed = self._fixed_rows[i]
@@ -473,7 +590,27 @@ class LexQP:
                 r = M @ z - b
                 how = "skip"
                 iters = 0
-                if np.max(np.abs(r), initial=0.0) > st.skip_tol and d > 0:
+                if (st.rank_one and st.backend == "active_set" and M.shape[0] == 1 and d > 0
+                        and abs(r[0]) > st.skip_tol):
+                    qp = self._rank_one_qp(i, Z, fixed, M)
+                    Rz = fixed @ z
+                    y, ok, iters = qp.solve(
+                        float(r[0]), flo - Rz, fhi - Rz, hint=hint if hint_rows is fixed else None
+                    )
+                    hint, hint_rows = qp.working_set, fixed
+                    qp_solves += 1
+                    z_new = z + Z @ y
+                    r_new = M @ z_new - b
+                    feasible = (
+                        np.max(_violation(fixed @ z_new, flo, fhi), initial=0.0) <= st.accept_tol
+                    )
+                    if feasible and np.all(np.isfinite(z_new)) and r_new @ r_new <= r @ r + 1e-12:
+                        z, r, how = z_new, r_new, "qp"
+                    else:
+                        how = "rejected"
+                    if not (ok and feasible) and status == "optimal":
+                        status = "inaccurate"
+                elif np.max(np.abs(r), initial=0.0) > st.skip_tol and d > 0:
                     pinv = self._step_pinv[i]
                     step = -(Z @ (pinv @ r))
                     z_try = z + step
@@ -522,6 +659,105 @@ class LexQP:
             solve_time=time.perf_counter() - t0,
         )
 
+    def _best_start(
+        self,
+        z: np.ndarray,
+        guesses: np.ndarray,
+        lo_h: np.ndarray,
+        hi_h: np.ndarray,
+        level_data: Sequence[tuple[np.ndarray, np.ndarray] | np.ndarray],
+    ) -> np.ndarray:
+        """The start among the default point z and the guesses (projected onto E z = e) that
+        is lexicographically least violating: hard inequalities first, then each inequality
+        level up to the first equality task (sums of squared violations, a level met up to
+        ``skip_tol`` counts as 0). Ties keep the earlier candidate (z first).
+
+        A start without violation lets those levels be skipped without any QP; the solution
+        does not depend on the start (each level's optimal violation is unique and fixed).
+        """
+        Zh = self._Z_hard
+        cands = np.vstack([z, z + ((guesses - z) @ Zh) @ Zh.T])
+        scores = []
+        blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        if self.C.shape[0]:
+            blocks.append((self.C, lo_h, hi_h))
+        for level, data in zip(self.levels, level_data, strict=True):
+            if level.kind != "inequality":
+                break
+            blocks.append((level.matrix, data[0], data[1]))
+        for M, lo, hi in blocks:
+            V = cands @ M.T
+            viol = np.maximum(np.maximum(lo - V, V - hi), 0.0)
+            sq = np.einsum("ij,ij->i", viol, viol)
+            sq[viol.max(axis=1, initial=0.0) <= self.settings.skip_tol] = 0.0
+            scores.append(sq)
+        if not scores:
+            return z
+        best = int(np.lexsort(tuple(reversed(scores)))[0])
+        return cands[best]
+
+    def _solve_chain(
+        self,
+        chain: _Chain,
+        z: np.ndarray,
+        flo: np.ndarray,
+        fhi: np.ndarray,
+        level_data: Sequence[np.ndarray],
+        hint: list[tuple[int, int]] | None,
+        hint_rows: np.ndarray | None,
+    ) -> tuple[np.ndarray, list[LevelResult], bool, int] | None:
+        """A run of one-row equality tasks as one active set (``solve_rank_one_chain``).
+
+        The result is checked like every QP result (finite, fixed rows within their bands,
+        no task degraded); None if it fails the check, and the caller then solves the tasks
+        one by one.
+        """
+        st = self.settings
+        i0, i1 = chain.start, chain.stop
+        fixed = self._fixed_rows[i0]
+        b = np.concatenate([level_data[k] for k in range(i0, i1)])
+        r_start = chain.M @ z - b
+        if not np.any(np.abs(r_start) > st.skip_tol):
+            results = [
+                LevelResult(self.levels[k].name, float(r_start[k - i0] ** 2),
+                            r_start[k - i0 : k - i0 + 1], "skip", 0)
+                for k in range(i0, i1)
+            ]
+            return z, results, True, 0
+        Rz = fixed @ z
+        ws = chain.working_set
+        if hint and hint_rows is fixed:
+            ws = hint + ws
+        res = solve_rank_one_chain(
+            chain.cs, r_start, chain.G, flo - Rz, fhi - Rz, chain.free, chain.pins, ws,
+            skip_tol=st.skip_tol, max_iter=chain.max_iter,
+        )
+        z_new = z + chain.Z @ res.y
+        r_new = chain.M @ z_new - b
+        if not (
+            np.all(np.isfinite(z_new))
+            and np.max(_violation(fixed @ z_new, flo, fhi), initial=0.0) <= st.accept_tol
+        ):
+            chain.working_set = []
+            return None
+        # No task may end worse than it started (after the tasks above): each one only
+        # improves on its own residual.
+        if np.any(r_new**2 > res.start_residuals**2 + 1e-12):
+            chain.working_set = []
+            return None
+        chain.working_set = res.working_set
+        results = [
+            LevelResult(
+                self.levels[k].name,
+                float(r_new[k - i0] ** 2),
+                r_new[k - i0 : k - i0 + 1],
+                "qp" if res.solved[k - i0] else "skip",
+                res.iterations[k - i0],
+            )
+            for k in range(i0, i1)
+        ]
+        return z_new, results, res.converged, sum(res.solved)
+
     def _solve_ineq(
         self,
         qp: _LevelQP,
@@ -546,7 +782,19 @@ class LexQP:
         lower = np.concatenate([flo - Rz, np.full(m, -_INF), lo - Mz, np.zeros(m)])
         upper = np.concatenate([fhi - Rz, hi - Mz, np.full(m, _INF), np.full(m, _INF)])
         x0 = np.concatenate([np.zeros(d), viol0])
-        x, ok, iters = qp.solve(np.zeros(d + m), lower, upper, x0)
+        # Start with every slack row pinned: s_i at its row's violation (the violated side's
+        # row "M z -/+ s" at its bound) or s_i >= 0 at 0. These m rows are active at x0 and
+        # independent (one per s_i), so the first step is already the least-squares step of
+        # the violated rows over the free space instead of m single-row additions.
+        nf = fixed.shape[0]
+        upper_side = Mz - hi
+        hint = [
+            (nf + i, 1) if upper_side[i] > 0.0 and viol0[i] > 0.0
+            else (nf + m + i, -1) if viol0[i] > 0.0
+            else (nf + 2 * m + i, -1)
+            for i in range(m)
+        ]
+        x, ok, iters = qp.solve(np.zeros(d + m), lower, upper, x0, hint)
         z_new = z + Z @ x[:d]
         viol_new = _violation(M @ z_new, lo, hi)
         feasible = (

@@ -44,10 +44,12 @@ import numpy as np
 
 from bus_env.params import BusParams
 from controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
+from controllers.curvature import CurvePreview
 from controllers.closed_loop import lead_vehicle_bound as lead_vehicle_bound  # re-exported
 from controllers.lexqp import Level, LexQP, LexSettings, LexSolution
 from controllers.motion import AffineMotion, interval_grid
 from controllers.plan import Plan
+from controllers.warm_start import stop_profiles
 
 POLICIES = ("strict", "at_all_cost", "comfort", "by_kind")
 
@@ -110,6 +112,8 @@ class _Formulation:
         if accel_bounds is not None:
             lo_a, hi_a = max(lo_a, accel_bounds[0]), min(hi_a, accel_bounds[1])
         self.accel_lo, self.accel_hi = lo_a, hi_a
+        # Braking decelerations of the candidate starts (controllers.warm_start).
+        self.stop_decels = sorted({min(b, -lo_a) for b in (a_c, a_max) if min(b, -lo_a) > 0})
         self.max_jerk = max_jerk
         self.X_const = (Xv[1:], Xa[1:])
         self.V_const = (Vv[1:], Va[1:])
@@ -126,14 +130,18 @@ class _Formulation:
         )
 
     def solve(
-        self, v0: float, a0: float, vdes: float, x_obs: np.ndarray, guess: np.ndarray | None
+        self, v0: float, a0: float, vdes: float, x_obs: np.ndarray, guess: np.ndarray | None,
+        speed_bound: np.ndarray | None = None,
     ) -> LexSolution:
         p = self.params
         K, n = self.K, self.n
         e = np.array([-(self.eq_const[0] * v0 + self.eq_const[1] * a0)])
         sc = self.speed_const_v * v0 + self.speed_const_a * a0
         lo = [-sc]
-        hi = [p.max_speed - sc]
+        if speed_bound is None:
+            hi = [p.max_speed - sc]
+        else:  # per-point bounds (curve speed limits, controllers.curvature) below v_max
+            hi = [np.minimum(p.max_speed, speed_bound) - sc]
         if self.hard_accel:
             lo.append(np.full(n, self.accel_lo))
             hi.append(np.full(n, self.accel_hi))
@@ -157,6 +165,9 @@ class _Formulation:
                 data.append(
                     np.array([vdes - (self.V_const[0][k - 1] * v0 + self.V_const[1][k - 1] * a0)])
                 )
+        starts = stop_profiles(self.motion.intervals, v0, a0, self.stop_decels)
+        if starts:  # candidate starts for the slack levels; the solver keeps the best
+            guess = np.vstack(([guess] if guess is not None else []) + starts)
         return self.solver.solve(e, np.concatenate(lo), np.concatenate(hi), data, guess)
 
     def to_plan(
@@ -215,6 +226,11 @@ class LexMPC(ClosedLoopMPC):
         replan_tolerance: in closed loop the previous plan is followed while the measured speed
             (m/s) and acceleration (m/s^2) stay this close to it and the world is unchanged.
         settings: numerical settings of the lexicographic solver.
+        compensation: actuator delay / offset pre-compensation (Sec. VI,
+            :mod:`controllers.compensation`): ``"auto"`` (default: the env's actuator model,
+            nothing for an ideal one), ``None`` / ``"off"``, or an ``ActuatorModel``-like
+            object (``delay`` s, ``offset`` m/s^2; e.g. an identified ``ActuatorEstimate``),
+            a dict or a ``(delay, offset)`` pair.
     """
 
     def __init__(
@@ -228,6 +244,7 @@ class LexMPC(ClosedLoopMPC):
         stop_margin: float = 0.0,
         replan_tolerance: float = 1e-3,
         settings: LexSettings | None = None,
+        compensation: Any = "auto",
     ) -> None:
         if policy not in POLICIES:
             raise ValueError(f"unknown policy {policy!r}; choose from {POLICIES}")
@@ -235,7 +252,8 @@ class LexMPC(ClosedLoopMPC):
         self.params = params or BusParams()
         self.settings = settings or LexSettings()
         self._formulations: dict[tuple, _Formulation] = {}
-        self._init_closed_loop(env, lead_brake_decel, gap, stop_margin, replan_tolerance)
+        self._init_closed_loop(env, lead_brake_decel, gap, stop_margin, replan_tolerance,
+                               compensation)
 
     _env_hint = "LexMPC(policy, env=env)"
 
@@ -267,6 +285,7 @@ class LexMPC(ClosedLoopMPC):
         obstacle_is_person: bool = False,
         first_interval: float | None = None,
         initial_guess: np.ndarray | None = None,
+        curvature: CurvePreview | None = None,
     ) -> Plan:
         """Solve the policy's LexP from the current state.
 
@@ -278,6 +297,8 @@ class LexMPC(ClosedLoopMPC):
             obstacle_is_person: for ``by_kind``: treat the obstacle as a person.
             first_interval: time to the next grid point (s) in (0, T]; None for the paper's grid.
             initial_guess: accelerations a_1..a_{K-1} to warm-start from.
+            curvature: a preview of the lane's curvature ahead; its curve speed limits bound
+                the speeds of (5) at every half point (``controllers.curvature``).
         """
         t0 = time.perf_counter()
         v0 = _finite("speed", speed)
@@ -289,5 +310,8 @@ class LexMPC(ClosedLoopMPC):
         x_obs = self.obstacle_bounds(f.motion.times, obstacle, stop_line, lead)
         if initial_guess is not None and len(initial_guess) != f.n:
             initial_guess = None
-        sol = f.solve(v0, a0, vdes, x_obs, initial_guess)
+        bound = None
+        if curvature is not None:
+            bound = curvature.point_bounds(f.motion.times, v0, a0, self.params)
+        sol = f.solve(v0, a0, vdes, x_obs, initial_guess, bound)
         return f.to_plan(sol, v0, a0, x_obs, policy, t0, self.feasibility_tolerance)

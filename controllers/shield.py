@@ -48,8 +48,9 @@ The model assumes the ideal actuator (no delay or offset, Sec. VI).
 ``policy_action``, ``executed_action`` (store this one in an off-policy replay buffer),
 ``shield_correction`` (executed - policy, normalised action units), ``shield_solve``
 (``"certificate"`` or ``"lexqp"``), ``shield_collision_violation`` (sum w^2 of the best
-continuation, m^2; > 0 means a collision is unavoidable within the enforced limits) and
-``shield_status``. ``intervention_penalty`` is subtracted from the reward when the shield acts.
+continuation, m^2; > 0 means a collision is unavoidable within the enforced limits),
+``shield_status`` and ``shield_time`` (s spent deciding). ``intervention_penalty`` is
+subtracted from the reward when the shield acts.
 
     python -m controllers.shield --episodes 300     # the benchmark of issue 4 (both rates)
 """
@@ -68,6 +69,7 @@ import gymnasium as gym
 import numpy as np
 
 from bus_env.params import BusParams
+from controllers.closed_loop import ROUND_OFF_JERK
 from controllers.lexqp import Level, LexQP, LexSettings
 from controllers.motion import AffineMotion, time_to_grid_point
 from controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
@@ -539,6 +541,8 @@ class MPCShield(gym.Wrapper):
                 executed = np.asarray(executed, dtype=np.float32).reshape(1)
             else:
                 jerk = (float(u[0]) - a0) / dt
+                if abs(jerk) <= ROUND_OFF_JERK:
+                    jerk = 0.0  # round-off: a bus at rest would otherwise creep (closed_loop)
                 executed = np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)],
                                     dtype=np.float32)
         if stop:
@@ -569,7 +573,9 @@ class MPCShield(gym.Wrapper):
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
+        t0 = time.perf_counter()
         d = self.decide(action)
+        decision_time = time.perf_counter() - t0
         obs, reward, terminated, truncated, info = self.env.step(d["executed"])
         self._cont = d["continuation"]
         self._read_state(obs, info)
@@ -585,6 +591,7 @@ class MPCShield(gym.Wrapper):
         info["shield_solve"] = d["how"]
         info["shield_collision_violation"] = d["collision"]
         info["shield_status"] = d["status"]
+        info["shield_time"] = decision_time
         return obs, reward, terminated, truncated, info
 
 

@@ -608,6 +608,11 @@ class WeightedMPC(ClosedLoopMPC):
         replan_tolerance: in closed loop the previous plan is followed while the measured speed
             (m/s) and acceleration (m/s^2) stay this close to it and the world is unchanged.
         settings: numerical settings (:class:`WeightedSettings`).
+        compensation: actuator delay / offset pre-compensation (Sec. VI,
+            :mod:`controllers.compensation`): ``"auto"`` (default: the env's actuator model,
+            nothing for an ideal one), ``None`` / ``"off"``, or an ``ActuatorModel``-like
+            object (``delay`` s, ``offset`` m/s^2; e.g. an identified ``ActuatorEstimate``),
+            a dict or a ``(delay, offset)`` pair.
 
     Attributes:
         stats: counts of plans by how they were obtained (``"region"``: exact warm start,
@@ -626,6 +631,7 @@ class WeightedMPC(ClosedLoopMPC):
         stop_margin: float = 0.0,
         replan_tolerance: float = 1e-3,
         settings: WeightedSettings | None = None,
+        compensation: Any = "auto",
     ) -> None:
         self.policy = "weighted"
         self.params = params or BusParams()
@@ -633,7 +639,8 @@ class WeightedMPC(ClosedLoopMPC):
         self._qps: dict[tuple, _WeightedQP] = {}
         self._fallback: LexMPC | None = None
         self.stats = {"region": 0, "near": 0, "cold": 0, "long": 0, "fallback": 0, "inaccurate": 0}
-        self._init_closed_loop(env, lead_brake_decel, gap, stop_margin, replan_tolerance)
+        self._init_closed_loop(env, lead_brake_decel, gap, stop_margin, replan_tolerance,
+                               compensation)
 
     def _plan_policy(self, obstacle_is_person: bool) -> str:
         return "weighted"

@@ -137,19 +137,31 @@ def paper_figures(out: Path, closed: bool = True,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m evaluation.figures",
-                                     description="Write the paper's figures as PNG files.")
-    parser.add_argument("which", nargs="?", default="paper", choices=["paper"],
-                        help="which figures (default: paper)")
+    parser = argparse.ArgumentParser(
+        prog="python -m evaluation.figures",
+        description="Write figures as PNG files: the paper's (Figs. 2-6, 8, 9) and the "
+                    "benchmark's (a quick benchmark run, `lexbus bench --quick`).")
+    parser.add_argument("which", nargs="?", default="all", choices=["all", "paper", "bench"],
+                        help="which figures (default: all)")
     parser.add_argument("--out", type=Path, default=Path("results/figures"))
     parser.add_argument("--open-loop-only", action="store_true",
-                        help="skip the closed-loop runs")
+                        help="skip the closed-loop runs of the paper's figures")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="benchmark worker processes (default: all cores)")
     args = parser.parse_args(argv)
-    paper_figures(args.out, closed=not args.open_loop_only)
-    from evaluation.figures_defensive import defensive_figures
+    if args.which in ("all", "paper"):
+        paper_figures(args.out, closed=not args.open_loop_only)
+        from evaluation.figures_defensive import defensive_figures
 
-    for path in defensive_figures(args.out):
-        print(f"wrote {path}")
+        for path in defensive_figures(args.out):
+            print(f"wrote {path}")
+    if args.which in ("all", "bench"):
+        from evaluation import benchmark
+
+        bench_argv = ["--quick", "--out", str(args.out / "bench")]
+        if args.workers is not None:
+            bench_argv += ["--workers", str(args.workers)]
+        benchmark.main(bench_argv)
     return 0
 
 

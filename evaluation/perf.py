@@ -12,6 +12,8 @@ Subcommands (others add theirs with :func:`build_parser`'s ``subparsers``):
   (mode "project", a_max hard) driven by a uniformly random policy, for the default config
   (passengers on) and for the random-obstacle benchmark config; also the intervention rate and
   how often the LexQP had to be solved. Target: >= 1,000 steps/s.
+* ``traffic``: steps per second of ``BusTraffic-v0`` next to highway-env's ``highway-fast-v0``
+  in the same process, and their ratio (target >= 5; :mod:`evaluation.perf_traffic`).
 """
 
 from __future__ import annotations
@@ -129,6 +131,24 @@ def run_mpc(args: argparse.Namespace) -> list[dict[str, Any]]:
     return rows
 
 
+def run_traffic(args: argparse.Namespace) -> dict[str, Any]:
+    """BusTraffic-v0 steps/s next to highway-env's highway-fast-v0 (:mod:`evaluation.perf_traffic`)."""
+    from evaluation.perf_traffic import run_traffic_benchmark
+
+    result = run_traffic_benchmark(args.steps, args.highway_steps, args.seed, args.repeats)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        bus, ref = result["bustraffic"], result["highway_fast"]
+        print(f"BusTraffic-v0 (default config, passengers on): {bus['steps_per_s']:10,.0f} steps/s "
+              f"({bus['simulated_s_per_s']:8,.1f} simulated s/s, {bus['step_s']:g} s per step)")
+        print(f"highway-fast-v0:                              {ref['steps_per_s']:10,.1f} steps/s "
+              f"({ref['simulated_s_per_s']:8,.1f} simulated s/s, {ref['step_s']:g} s per step)")
+        print(f"ratio:                                        {result['ratio']:10.1f} "
+              f"(target >= 5; simulated time: {result['simulated_time_ratio']:.1f})")
+    return result
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, Any]:
     parser = argparse.ArgumentParser(prog="python -m evaluation.perf",
                                      description="Performance benchmarks of lexbus.")
@@ -155,6 +175,16 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--json", action="store_true", help="print the rows as JSON")
     r.set_defaults(func=run_mpc)
+    tr = sub.add_parser("traffic", help="BusTraffic-v0 steps/s against highway-fast-v0",
+                        description=run_traffic.__doc__)
+    tr.add_argument("--steps", type=int, default=5_000,
+                    help="BusTraffic-v0 steps per timing (default 5000)")
+    tr.add_argument("--highway-steps", type=int, default=200,
+                    help="highway-fast-v0 steps per timing (default 200; it is slow)")
+    tr.add_argument("--repeats", type=int, default=2, help="timings, best kept (default 2)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--json", action="store_true", help="print one JSON object")
+    tr.set_defaults(func=run_traffic)
     return parser, sub
 
 

@@ -1,0 +1,425 @@
+"""``lexbus bench``: controllers x suites x episodes -> Markdown table, CSV, JSON and plots.
+
+    lexbus bench --quick                                   # the README's main job, <= 3 min
+    lexbus bench                                           # every row, every suite, 100 episodes
+    lexbus bench --suite paper,red-light --controllers lexmpc-strict,idm --episodes 20
+    lexbus bench --backend ray --address auto              # the same on a Ray cluster
+    lexbus bench --list                                    # controller and suite names
+
+Episodes are independent and run in parallel: in local processes by default (``--workers``),
+or as Ray tasks (``--backend ray``). Work is cut into chunks of ``--chunk`` consecutive
+episodes of one (controller, suite); a chunk builds its env and controller once and resets both
+per episode, with the episode's seed. Chunks depend only on the command line, never on the
+number of workers or the backend, so every backend returns the same numbers for the same seeds.
+
+Output (``--out DIR``, default ``results/bench-<time>``): ``results.json`` (a list of rows, one
+per (controller, suite), with the keys of DESIGN.md §3 "Benchmark output" and more, see
+:func:`evaluation.metrics.aggregate`), ``results.csv``, ``episodes.csv`` (one line per
+episode), ``table.md``, ``command.txt`` and the figures of :mod:`evaluation.bench_plots`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import shlex
+import sys
+import time
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from datetime import datetime
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from evaluation.metrics import EpisodeMetrics, EpisodeRecorder, aggregate
+from evaluation.registry import (
+    CONTROLLERS,
+    ControllerUnavailable,
+    controller_names,
+    get_controller,
+)
+from evaluation.suites import Episode, Suite, load_suites
+
+#: ``--quick``: these suites with this many test episodes each, every quick controller.
+QUICK_SUITES: tuple[str, ...] = ("paper", "sudden-obstacle", "lead-vehicle", "red-light",
+                                 "pedestrians")
+QUICK_EPISODES = 6
+DEFAULT_EPISODES = 100
+DEFAULT_CHUNK = 10
+
+#: Columns of the printed table: (row key, header, format).
+TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("collision_rate", "coll.", "{:.2f}"),
+    ("avoidable_collision_rate", "avoid.", "{:.2f}"),
+    ("impact_speed_mean", "v_imp m/s", "{:.1f}"),
+    ("comfort_excess_time", "t>a_c s", "{:.2f}"),
+    ("safety_excess_time", "t>a_max s", "{:.2f}"),
+    ("passenger_steps", "steps", "{:.1f}"),
+    ("passenger_falls", "falls", "{:.2f}"),
+    ("jerk_rms", "jerk rms", "{:.2f}"),
+    ("stop_jolt", "jolt m/s²", "{:.2f}"),
+    ("speed_ratio", "v/v_des", "{:.3f}"),
+    ("travel_time", "time s", "{:.1f}"),
+    ("stop_error", "stop err m", "{:.2f}"),
+    ("region_v_time", "region V s", "{:.2f}"),
+    ("shield_interventions", "shield", "{:.1f}"),
+    ("decision_ms_median", "ms med", "{:.3f}"),
+    ("decision_ms_p99", "ms p99", "{:.2f}"),
+)
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Consecutive episodes of one (controller, suite), run by one worker."""
+
+    controller: str
+    suite: Suite
+    episodes: tuple[Episode, ...]
+    trajectory_episodes: tuple[int, ...] = (0,)
+
+
+@dataclass
+class ChunkResult:
+    """Metrics of a chunk's episodes, recorded trajectories, or why the controller is missing."""
+
+    controller: str
+    suite: str
+    metrics: list[EpisodeMetrics] = field(default_factory=list)
+    trajectories: dict[int, dict[str, list[float]]] = field(default_factory=dict)
+    unavailable: str | None = None
+    seconds: float = 0.0
+
+
+def _reset_policy(policy: Any, seed: int) -> None:
+    reset = getattr(policy, "reset", None)
+    if reset is None:
+        return
+    try:
+        reset(seed=seed)
+    except TypeError:
+        reset()
+
+
+def run_chunk(chunk: Chunk) -> ChunkResult:
+    """Run a chunk's episodes (in this process) and return their metrics."""
+    t_start = time.perf_counter()
+    suite = chunk.suite
+    out = ChunkResult(chunk.controller, suite.name)
+    env = suite.make_env()
+    try:
+        env, policy = get_controller(chunk.controller).build(env)
+    except ControllerUnavailable as err:
+        env.close()
+        out.unavailable = str(err)
+        return out
+    base = env.unwrapped
+    recorder = EpisodeRecorder(base.observation_fields, base.params, float(base.config["dt"]))
+    for ep in chunk.episodes:
+        obs, info = env.reset(seed=ep.seed, options=suite.reset_options(ep))
+        _reset_policy(policy, ep.seed)
+        recorder.start(obs, info, chunk.controller, suite.name, ep.seed,
+                       ep.scenario or str(info.get("scenario", ""))[:60])
+        traj: dict[str, list[float]] | None = None
+        if ep.index in chunk.trajectory_episodes:
+            traj = {k: [float(info.get(k, 0.0))] for k in ("time", "position", "speed", "accel")}
+            traj["jerk"] = [0.0]
+        done = False
+        while not done:
+            t0 = time.perf_counter()
+            action, _ = policy.predict(obs, deterministic=True)
+            decision = time.perf_counter() - t0
+            obs, _, terminated, truncated, info = env.step(action)
+            recorder.step(obs, info, decision + float(info.get("shield_time", 0.0)))
+            if traj is not None:
+                for k in traj:
+                    traj[k].append(float(info.get(k, 0.0)))
+            done = terminated or truncated
+        out.metrics.append(recorder.finish())
+        if traj is not None:
+            out.trajectories[ep.index] = traj
+    env.close()
+    out.seconds = time.perf_counter() - t_start
+    return out
+
+
+def make_chunks(controllers: Sequence[str], suites: Sequence[Suite], episodes: int,
+                chunk_size: int = DEFAULT_CHUNK, split: str = "test") -> list[Chunk]:
+    """The work of a benchmark, cut into chunks (independent of workers and backend)."""
+    if episodes <= 0:
+        raise ValueError(f"episodes must be > 0, got {episodes}")
+    if chunk_size <= 0:
+        raise ValueError(f"chunk size must be > 0, got {chunk_size}")
+    chunks = []
+    for suite in suites:
+        eps = suite.episodes(episodes, split)
+        for name in controllers:
+            for i in range(0, episodes, chunk_size):
+                chunks.append(Chunk(name, suite, tuple(eps[i:i + chunk_size])))
+    return chunks
+
+
+def _worker_init() -> None:
+    # one BLAS/torch thread per worker: the workers already use every core
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+
+def _run_local(chunks: Sequence[Chunk], workers: int, progress: bool
+               ) -> Iterable[ChunkResult]:
+    total = sum(len(c.episodes) for c in chunks)
+    bar = tqdm(total=total, unit="ep", desc="bench", disable=not progress, file=sys.stderr)
+    try:
+        if workers <= 1:
+            for c in chunks:
+                res = run_chunk(c)
+                bar.update(len(c.episodes))
+                yield res
+            return
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            futures = {pool.submit(run_chunk, c): c for c in chunks}
+            for fut in as_completed(futures):
+                bar.update(len(futures[fut].episodes))
+                yield fut.result()
+    finally:
+        bar.close()
+
+
+def _run_ray(chunks: Sequence[Chunk], workers: int, address: str | None, progress: bool
+             ) -> Iterable[ChunkResult]:
+    try:
+        import ray
+    except ImportError as err:
+        raise SystemExit("--backend ray needs Ray: pip install 'lexbus[ray]'") from err
+    started = not ray.is_initialized()
+    if started:
+        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                                  "configure_logging": False}
+        if address:
+            ray.init(address=address, **kwargs)
+        else:
+            ray.init(num_cpus=workers, **kwargs)
+    remote = ray.remote(num_cpus=1)(run_chunk)
+    total = sum(len(c.episodes) for c in chunks)
+    bar = tqdm(total=total, unit="ep", desc="bench (ray)", disable=not progress,
+               file=sys.stderr)
+    try:
+        pending = {remote.remote(c): c for c in chunks}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                bar.update(len(pending.pop(ref).episodes))
+                yield ray.get(ref)
+    finally:
+        bar.close()
+        if started:
+            ray.shutdown()
+
+
+@dataclass
+class BenchmarkResult:
+    """Rows (one per controller and suite), per-episode metrics, trajectories, skips."""
+
+    rows: list[dict[str, Any]]
+    episodes: list[EpisodeMetrics]
+    trajectories: dict[tuple[str, str], dict[int, dict[str, list[float]]]]
+    unavailable: dict[str, str]
+    seconds: float
+    worker_seconds: dict[str, float]
+
+
+def run_benchmark(controllers: Sequence[str], suites: Sequence[Suite], episodes: int, *,
+                  workers: int = 1, backend: str = "local", address: str | None = None,
+                  chunk_size: int = DEFAULT_CHUNK, split: str = "test",
+                  progress: bool = False) -> BenchmarkResult:
+    """Run the benchmark and aggregate it (rows in the order of ``controllers``, ``suites``)."""
+    for name in controllers:
+        get_controller(name)
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    t0 = time.perf_counter()
+    chunks = make_chunks(controllers, suites, episodes, chunk_size, split)
+    stream = (_run_local(chunks, workers, progress) if backend == "local"
+              else _run_ray(chunks, workers, address, progress))
+    by_key: dict[tuple[str, str], list[EpisodeMetrics]] = {}
+    trajectories: dict[tuple[str, str], dict[int, dict[str, list[float]]]] = {}
+    unavailable: dict[str, str] = {}
+    worker_seconds: dict[str, float] = {}
+    for res in stream:
+        worker_seconds[res.controller] = worker_seconds.get(res.controller, 0.0) + res.seconds
+        if res.unavailable is not None:
+            unavailable[res.controller] = res.unavailable
+            continue
+        by_key.setdefault((res.controller, res.suite), []).extend(res.metrics)
+        trajectories.setdefault((res.controller, res.suite), {}).update(res.trajectories)
+    rows, all_eps = [], []
+    for name in controllers:
+        for suite in suites:
+            eps = sorted(by_key.get((name, suite.name), []), key=lambda e: e.seed)
+            if eps:
+                rows.append(aggregate(eps))
+                all_eps.extend(eps)
+    return BenchmarkResult(rows, all_eps, trajectories, unavailable,
+                           time.perf_counter() - t0, worker_seconds)
+
+
+# ---------------------------------------------------------------------------- output
+def _fmt(value: Any, spec: str) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    return spec.format(value)
+
+
+def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
+    """The rows as a Markdown table (per-episode means; ms over all decisions)."""
+    head = ["controller", "suite", "n"] + [h for _, h, _ in TABLE_COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["controller"], r["suite"], str(r["episodes"])]
+        cells += [_fmt(r.get(k), f) for k, _, f in TABLE_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, (np.floating, np.integer)):
+        return _json_safe(value.item())
+    return value
+
+
+def write_results(result: BenchmarkResult, out: Path, command: str,
+                  json_path: Path | None = None, plots: bool = True) -> list[Path]:
+    """Write JSON, CSVs, the Markdown table, the command line and the figures under ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [{k: _json_safe(v) for k, v in r.items()} for r in result.rows]
+    written = []
+    paths = [out / "results.json"] + ([json_path] if json_path is not None else [])
+    for p in paths:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(rows, indent=1) + "\n")
+        written.append(p)
+    if rows:
+        with open(out / "results.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        written.append(out / "results.csv")
+    if result.episodes:
+        eps = [e.as_dict() for e in result.episodes]
+        with open(out / "episodes.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(eps[0]))
+            w.writeheader()
+            w.writerows(eps)
+        written.append(out / "episodes.csv")
+    (out / "table.md").write_text(markdown_table(result.rows) + "\n")
+    (out / "command.txt").write_text(command + "\n")
+    written += [out / "table.md", out / "command.txt"]
+    if plots and result.rows:
+        from evaluation.bench_plots import draw_all
+
+        written += draw_all(result, out / "figures")
+    return written
+
+
+# ---------------------------------------------------------------------------- CLI
+def _split_list(text: str | None) -> list[str] | None:
+    return None if text is None else [s.strip() for s in text.split(",") if s.strip()]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lexbus bench",
+        description="Benchmark every controller on the scenario suites: a Markdown table, "
+                    "CSV/JSON results and figures.")
+    parser.add_argument("--quick", action="store_true",
+                        help=f"a representative subset: suites {','.join(QUICK_SUITES)}, "
+                             f"{QUICK_EPISODES} episodes each (at most ~3 min on 2 cores)")
+    parser.add_argument("--suite", help="comma-separated suite names (default: all available)")
+    parser.add_argument("--suite-file", help="YAML file with more suites (same shape as "
+                                             "evaluation/suites.yaml)")
+    parser.add_argument("--controllers", help="comma-separated controller names "
+                                              "(default: all available)")
+    parser.add_argument("--episodes", type=int,
+                        help=f"test episodes per suite (default {DEFAULT_EPISODES}, quick "
+                             f"{QUICK_EPISODES})")
+    parser.add_argument("--split", default="test", choices=("train", "validation", "test"),
+                        help="seed split to evaluate on (default test)")
+    parser.add_argument("--json", type=Path, help="also write the JSON rows here")
+    parser.add_argument("--out", type=Path, help="results folder (default results/bench-TIME)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                        help="parallel worker processes (default: all cores)")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local")
+    parser.add_argument("--address", help="Ray cluster address (--backend ray; default: a "
+                                          "local Ray instance with --workers CPUs)")
+    parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
+                        help="episodes per task (default %(default)s)")
+    parser.add_argument("--no-plots", action="store_true", help="skip the figures")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--list", action="store_true", help="list controllers and suites")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    suites_all = load_suites(args.suite_file)
+    if args.list:
+        print("controllers:")
+        for name, spec in CONTROLLERS.items():
+            print(f"  {name:20s} {spec.description}")
+        print("suites:")
+        for name, s in suites_all.items():
+            note = "" if s.available else f"  [needs {s.env_id}, not registered]"
+            print(f"  {name:20s} {s.description}{note}")
+        return 0
+    names = _split_list(args.suite) or (list(QUICK_SUITES) if args.quick else list(suites_all))
+    unknown = [n for n in names if n not in suites_all]
+    if unknown:
+        raise SystemExit(f"unknown suite(s) {unknown}; valid: {', '.join(suites_all)}")
+    suites = []
+    for n in names:
+        if suites_all[n].available:
+            suites.append(suites_all[n])
+        elif args.suite:
+            raise SystemExit(f"suite {n!r} needs {suites_all[n].env_id}, which is not "
+                             "registered")
+        else:
+            print(f"skipping suite {n!r}: {suites_all[n].env_id} is not registered",
+                  file=sys.stderr)
+    controllers = _split_list(args.controllers) or [
+        n for n in controller_names() if CONTROLLERS[n].quick or not args.quick]
+    for n in controllers:
+        if n not in CONTROLLERS:
+            raise SystemExit(f"unknown controller {n!r}; valid: {', '.join(CONTROLLERS)}")
+    episodes = args.episodes or (QUICK_EPISODES if args.quick else DEFAULT_EPISODES)
+    print(f"lexbus bench: {len(controllers)} controllers x {len(suites)} suites x {episodes} "
+          f"episodes, {args.workers} workers ({args.backend})", file=sys.stderr)
+    result = run_benchmark(controllers, suites, episodes, workers=args.workers,
+                           backend=args.backend, address=args.address, chunk_size=args.chunk,
+                           split=args.split, progress=not args.no_progress)
+    for name, why in result.unavailable.items():
+        print(f"skipped {name}: {why}", file=sys.stderr)
+    out = args.out or Path("results") / f"bench-{datetime.now():%Y%m%d-%H%M%S}"
+    command = "lexbus bench " + " ".join(shlex.quote(a) for a in argv)
+    write_results(result, out, command, args.json, plots=not args.no_plots)
+    print(markdown_table(result.rows))
+    busiest = sorted(result.worker_seconds.items(), key=lambda kv: -kv[1])
+    share = ", ".join(f"{k} {v:.0f} s" for k, v in busiest[:6])
+    print(f"\n{len(result.episodes)} episodes in {result.seconds:.1f} s wall; worker time by "
+          f"controller: {share}; results in {out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,314 @@
+"""Per-episode metrics from an env's step stream, and their aggregates over episodes.
+
+:class:`EpisodeRecorder` is fed every step's ``info`` dict (BusDecel-v0's keys, see
+``bus_env.env``) and observation, plus the controller's compute time per decision, and returns
+an :class:`EpisodeMetrics`. Everything is read from ``info`` except two quantities that need what
+the bus *saw*: the avoidability of a collision (the state when the obstacle first appeared) and
+the time in Fig. 8's region V (the pedestrians on the sidewalk), both read from the observation
+by field name.
+
+Definitions (units in brackets):
+
+* ``collision`` (0/1) and ``impact_speed`` [m/s] (relative to a lead vehicle);
+* ``avoidable_collision`` (0/1): the strict LexMPC (10), planning from the state of the first
+  observation that showed the obstacle it hit (on the 1 s grid aligned to absolute time, as in
+  closed loop), finds a plan with collision slack w = 0; for a lead vehicle, under the MPC's
+  worst-case braking assumption (so "avoidable" means *certainly* avoidable by the strict MPC);
+* ``comfort_excess_time`` [s] and ``comfort_excess_area`` [m/s]: time with |a| > a_c and the
+  integral of |a| - a_c over it, exact over each step; ``safety_excess_time`` [s],
+  ``safety_excess_area`` [m/s] the same above a_max;
+* ``passenger_steps``, ``passenger_falls``: recovery steps and falls of standing passengers;
+* ``jerk_rms``, ``jerk_peak`` [m/s^3] of the applied jerk;
+* ``stop_jolt`` [m/s^2]: the largest |a| just before the bus came to rest (the sudden drop of
+  deceleration at a stop, Sec. VI);
+* ``speed_ratio``: mean speed (distance / time) over the desired speed;
+* ``travel_time`` [s]: episode duration; ``arrived`` (0/1): reached the terminal;
+* ``stop_error`` [m]: mean |distance to the stop line| when the bus first comes to rest within
+  5 m of a stop line it must stop at (red or amber light, bus stop, terminal; NaN if none);
+* ``region_v_time`` [s]: time with a pedestrian (the next or the one after) in region V of
+  Fig. 8 (too close to stop, too early to have passed; ``controllers.defensive.step_in_region``);
+* ``shield_interventions``: steps where a shield changed the policy's action;
+* ``decision_ms`` [ms]: the controller's compute time per decision (its ``predict`` plus a
+  shield's decision), summarised as median and 99th percentile.
+
+Aggregates (:func:`aggregate`) are means over episodes with a 95 % confidence half-width
+(normal approximation, 1.96 s / sqrt(n)); rates are means of 0/1 values. Mean impact speed is
+over the episodes with a collision; stop error over the episodes with a served stop.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bus_env.params import BusParams
+from controllers.closed_loop import LeadVehicle
+from controllers.defensive import step_in_region
+from controllers.motion import time_to_grid_point
+
+#: Speed (m/s) at or below which the bus is at rest (the env's standstill hold is 1 mm/s).
+STANDSTILL_SPEED = 1e-3
+#: A bus coming to rest within this distance (m) of a stop line has stopped *at* it.
+STOP_LINE_RANGE = 5.0
+
+#: Metrics averaged by :func:`aggregate` (per episode), in table order.
+EPISODE_METRICS: tuple[str, ...] = (
+    "collision", "avoidable_collision", "impact_speed", "comfort_excess_time",
+    "comfort_excess_area", "safety_excess_time", "safety_excess_area", "passenger_steps",
+    "passenger_falls", "jerk_rms", "jerk_peak", "stop_jolt", "speed_ratio", "travel_time",
+    "arrived", "stop_error", "region_v_time", "shield_interventions",
+)
+
+
+@dataclass
+class EpisodeMetrics:
+    """The metrics of one episode (see the module docstring for definitions and units)."""
+
+    controller: str
+    suite: str
+    seed: int
+    scenario: str
+    steps: int
+    collision: float
+    avoidable_collision: float
+    impact_speed: float
+    comfort_excess_time: float
+    comfort_excess_area: float
+    safety_excess_time: float
+    safety_excess_area: float
+    passenger_steps: float
+    passenger_falls: float
+    jerk_rms: float
+    jerk_peak: float
+    stop_jolt: float
+    speed_ratio: float
+    travel_time: float
+    arrived: float
+    stop_error: float
+    region_v_time: float
+    shield_interventions: float
+    decision_ms: list[float] = field(default_factory=list, repr=False)
+
+    def as_dict(self, with_decisions: bool = False) -> dict[str, Any]:
+        d = asdict(self)
+        if not with_decisions:
+            d.pop("decision_ms")
+            ms = np.asarray(self.decision_ms)
+            d["decision_ms_median"] = float(np.median(ms)) if ms.size else math.nan
+            d["decision_ms_p99"] = float(np.percentile(ms, 99)) if ms.size else math.nan
+        return d
+
+
+class EpisodeRecorder:
+    """Accumulates one episode's metrics from ``reset`` / ``step`` outputs.
+
+    Args:
+        observation_fields: the env's ``observation_fields`` (observations are read by name).
+        params: bus parameters (limits, for region V and the avoidability planner).
+        dt: control period (s).
+        avoidability: plan the strict LexMPC at a collision to decide whether it was avoidable
+            (costs one plan per collision); False leaves ``avoidable_collision`` = NaN.
+    """
+
+    def __init__(self, observation_fields: Sequence[str], params: BusParams, dt: float,
+                 avoidability: bool = True) -> None:
+        self.index = {name: i for i, name in enumerate(observation_fields)}
+        self.params = params
+        self.dt = float(dt)
+        self._strict = None
+        if avoidability:
+            from controllers.mpc import LexMPC
+
+            self._strict = LexMPC("strict", params=params)
+            # the closed loop's float32 tolerance, as the controllers have with an env
+            self._strict.feasibility_tolerance = 1e-3
+
+    def _f(self, obs: np.ndarray, name: str, default: float = 0.0) -> float:
+        i = self.index.get(name)
+        return default if i is None else float(obs[i])
+
+    def start(self, obs: np.ndarray, info: Mapping[str, Any], controller: str = "",
+              suite: str = "", seed: int = 0, scenario: str = "") -> None:
+        """Begin an episode at the observation and info of ``reset``."""
+        self.meta = (controller, suite, int(seed), scenario)
+        self.steps = 0
+        self.time = 0.0
+        self.position0 = float(info.get("position", self._f(obs, "position")))
+        self.position = self.position0
+        self.desired_speed = self._f(obs, "desired_speed")
+        self.sums = dict.fromkeys(("comfort_excess_time", "comfort_excess_area",
+                                   "safety_excess_time", "safety_excess_area",
+                                   "passenger_steps", "passenger_falls", "shield_interventions",
+                                   "region_v_time", "jerk_sq"), 0.0)
+        self.jerk_peak = 0.0
+        self.stop_jolt = 0.0
+        self.stop_errors: list[float] = []
+        self._lines_stopped_at: set[float] = set()
+        self._moving = float(info.get("speed", self._f(obs, "speed"))) > STANDSTILL_SPEED
+        self.collision = False
+        self.avoidable = math.nan
+        self.impact_speed = math.nan
+        self.arrived = False
+        self.decisions: list[float] = []
+        # obstacles seen: key -> (t, v, a, v_des, obstacle kwargs for plan())
+        self.appeared: dict[Any, tuple[float, float, float, float, dict[str, Any]]] = {}
+        self._last_obs = np.asarray(obs)
+        self._note_obstacle(obs, info)
+
+    def _note_obstacle(self, obs: np.ndarray, info: Mapping[str, Any]) -> None:
+        if self._f(obs, "obstacle_present") < 0.5:
+            return
+        x = float(info.get("position", self._f(obs, "position")))
+        d = max(self._f(obs, "obstacle_distance"), 0.0)
+        if self._f(obs, "obstacle_is_vehicle") > 0.5:
+            key: Any = "vehicle"
+            kwargs: dict[str, Any] = {"lead": LeadVehicle(d, self._f(obs, "obstacle_speed"),
+                                                          self._f(obs, "obstacle_accel"))}
+        else:
+            key = round(x + d, 3)
+            if any(isinstance(k, float) and abs(k - key) < 1e-2 for k in self.appeared):
+                return
+            kwargs = {"obstacle": d}
+        if key in self.appeared:
+            return
+        t = float(info.get("time", self._f(obs, "time")))
+        self.appeared[key] = (t, float(info.get("speed", self._f(obs, "speed"))),
+                              float(info.get("accel", self._f(obs, "accel"))),
+                              self._f(obs, "desired_speed"), kwargs)
+
+    def _note_stop(self, obs: np.ndarray, info: Mapping[str, Any]) -> None:
+        """The bus came to rest: if it is at a stop line (red light, bus stop, terminal), the
+        first rest in front of that line gives its stop error."""
+        if self._f(obs, "stop_present") < 0.5:
+            return
+        d = self._f(obs, "stop_distance")
+        if abs(d) > STOP_LINE_RANGE:
+            return
+        line = round(float(info.get("position", self._f(obs, "position"))) + d, 0)
+        if line not in self._lines_stopped_at:
+            self._lines_stopped_at.add(line)
+            self.stop_errors.append(abs(d))
+
+    def _region_v(self, obs: np.ndarray) -> bool:
+        v, a = self._f(obs, "speed"), self._f(obs, "accel")
+        for prefix in ("pedestrian", "pedestrian2"):
+            if self._f(obs, f"{prefix}_present") > 0.5 and step_in_region(
+                    self._f(obs, f"{prefix}_time_to_step_in"), self._f(obs, f"{prefix}_distance"),
+                    v, self.params, a) == 5:
+                return True
+        return False
+
+    def _was_avoidable(self, info: Mapping[str, Any]) -> float:
+        if self._strict is None:
+            return math.nan
+        if info.get("collision_kind") == "vehicle":
+            entry = self.appeared.get("vehicle")
+        else:
+            x = float(info["position"])
+            near = [k for k in self.appeared if isinstance(k, float) and k <= x + 1e-2]
+            entry = self.appeared[max(near)] if near else None
+        if entry is None:  # hit something never observed before: nothing could react
+            return 0.0
+        t, v, a, vdes, kwargs = entry
+        first = time_to_grid_point(t, self.params.T)
+        plan = self._strict.plan(v, a, vdes, first_interval=first, **kwargs)
+        return float(plan.collision_free)
+
+    def step(self, obs: np.ndarray, info: Mapping[str, Any],
+             decision_seconds: float | None = None) -> None:
+        """Record one step (the observation and info it returned, and the decision time)."""
+        prev_obs = self._last_obs
+        self.steps += 1
+        s = self.sums
+        for key in ("comfort_excess_time", "comfort_excess_area", "safety_excess_time",
+                    "safety_excess_area", "passenger_steps", "passenger_falls"):
+            s[key] += float(info.get(key, 0.0))
+        s["shield_interventions"] += float(bool(info.get("shield_active", False)))
+        jerk = float(info.get("jerk", 0.0))
+        s["jerk_sq"] += jerk * jerk
+        self.jerk_peak = max(self.jerk_peak, abs(jerk))
+        self.stop_jolt = max(self.stop_jolt, float(info.get("stop_jolt", 0.0)))
+        speed = float(info.get("speed", self._f(obs, "speed")))
+        if self._moving and speed <= STANDSTILL_SPEED:
+            self._note_stop(obs, info)
+        self._moving = speed > STANDSTILL_SPEED
+        if self._region_v(prev_obs):
+            s["region_v_time"] += self.dt
+        self.time = float(info.get("time", self.time + self.dt))
+        self.position = float(info.get("position", self.position))
+        if decision_seconds is not None:
+            self.decisions.append(1e3 * decision_seconds)
+        if info.get("collision"):
+            self.collision = True
+            self.impact_speed = float(info.get("impact_speed", math.nan))
+            self.avoidable = self._was_avoidable(info)
+        else:
+            self._note_obstacle(obs, info)
+        self.arrived = self.arrived or bool(info.get("arrived", False))
+        self._last_obs = np.asarray(obs)
+
+    def finish(self) -> EpisodeMetrics:
+        """The episode's metrics."""
+        s = self.sums
+        n = max(self.steps, 1)
+        distance = self.position - self.position0
+        ratio = (distance / self.time / self.desired_speed
+                 if self.time > 0 and self.desired_speed > 0 else math.nan)
+        controller, suite, seed, scenario = self.meta
+        return EpisodeMetrics(
+            controller=controller, suite=suite, seed=seed, scenario=scenario, steps=self.steps,
+            collision=float(self.collision),
+            avoidable_collision=(self.avoidable if self.collision else
+                                 (0.0 if self._strict is not None else math.nan)),
+            impact_speed=self.impact_speed,
+            comfort_excess_time=s["comfort_excess_time"],
+            comfort_excess_area=s["comfort_excess_area"],
+            safety_excess_time=s["safety_excess_time"],
+            safety_excess_area=s["safety_excess_area"],
+            passenger_steps=s["passenger_steps"], passenger_falls=s["passenger_falls"],
+            jerk_rms=math.sqrt(s["jerk_sq"] / n), jerk_peak=self.jerk_peak,
+            stop_jolt=self.stop_jolt, speed_ratio=ratio, travel_time=self.time,
+            arrived=float(self.arrived),
+            stop_error=float(np.mean(self.stop_errors)) if self.stop_errors else math.nan,
+            region_v_time=s["region_v_time"],
+            shield_interventions=s["shield_interventions"],
+            decision_ms=self.decisions,
+        )
+
+
+def mean_ci(values: Sequence[float]) -> tuple[float, float, int]:
+    """Mean, 95 % half-width (normal approximation) and count of the finite values."""
+    x = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if x.size == 0:
+        return math.nan, math.nan, 0
+    half = 1.96 * float(np.std(x, ddof=1)) / math.sqrt(x.size) if x.size > 1 else math.nan
+    return float(np.mean(x)), half, int(x.size)
+
+
+def aggregate(episodes: Sequence[EpisodeMetrics]) -> dict[str, Any]:
+    """One benchmark row from a (controller, suite)'s episodes.
+
+    Keys of DESIGN.md §3 "Benchmark output" (``collision_rate``, ``avoidable_collision_rate``,
+    ``impact_speed_mean``, ``comfort_excess_time``, ..., ``decision_ms_median``,
+    ``decision_ms_p99``) plus ``<metric>_ci`` half-widths and the extra metrics.
+    """
+    if not episodes:
+        raise ValueError("aggregate() needs at least one episode")
+    row: dict[str, Any] = {"controller": episodes[0].controller, "suite": episodes[0].suite,
+                           "episodes": len(episodes)}
+    rename = {"collision": "collision_rate", "avoidable_collision": "avoidable_collision_rate",
+              "impact_speed": "impact_speed_mean", "arrived": "arrival_rate"}
+    for metric in EPISODE_METRICS:
+        mean, half, _ = mean_ci([getattr(e, metric) for e in episodes])
+        key = rename.get(metric, metric)
+        row[key] = mean
+        row[f"{key}_ci"] = half
+    ms = np.concatenate([np.asarray(e.decision_ms, dtype=float) for e in episodes])
+    row["decisions"] = int(ms.size)
+    row["decision_ms_median"] = float(np.median(ms)) if ms.size else math.nan
+    row["decision_ms_p99"] = float(np.percentile(ms, 99)) if ms.size else math.nan
+    return row

@@ -1,0 +1,158 @@
+"""The benchmark's controllers by name (DESIGN.md §3 "Benchmark output").
+
+Each :class:`ControllerSpec` builds, for a fresh env of a suite, the env the episode runs in
+(possibly wrapped in :class:`controllers.MPCShield`) and the policy that drives it (anything
+with stable-baselines3's ``predict``). A controller whose parts are missing (a pretrained agent
+not shipped, an optional module absent) raises :class:`ControllerUnavailable` with the reason;
+the benchmark skips it and says so.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+
+class ControllerUnavailable(RuntimeError):
+    """A controller that cannot be built here (missing pretrained file, module, ...)."""
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A named controller of the benchmark.
+
+    Attributes:
+        name: the row name.
+        description: one line.
+        build: env -> (env to run, policy with ``predict``).
+        quick: part of ``lexbus bench --quick``.
+    """
+
+    name: str
+    description: str
+    build: Callable[[Any], tuple[Any, Any]]
+    quick: bool = True
+
+
+def _lexmpc(policy: str) -> Callable[[Any], tuple[Any, Any]]:
+    def build(env: Any) -> tuple[Any, Any]:
+        from controllers.mpc import LexMPC
+
+        return env, LexMPC(policy, env=env)
+
+    return build
+
+
+def _weighted(env: Any) -> tuple[Any, Any]:
+    from controllers.weighted import WeightedMPC
+
+    return env, WeightedMPC(env=env)
+
+
+def _defensive(env: Any) -> tuple[Any, Any]:
+    from controllers.defensive import DefensiveMPC
+
+    return env, DefensiveMPC(env=env)
+
+
+def _idm(env: Any) -> tuple[Any, Any]:
+    from controllers.baselines import IDMPolicy
+
+    return env, IDMPolicy(env)
+
+
+def _ttc(env: Any) -> tuple[Any, Any]:
+    from controllers.baselines import TTCBrakePolicy
+
+    return env, TTCBrakePolicy(env)
+
+
+def _random_shield(env: Any) -> tuple[Any, Any]:
+    from controllers.baselines import RandomPolicy
+    from controllers.shield import MPCShield
+
+    return MPCShield(env), RandomPolicy()
+
+
+def _compensated(env: Any) -> tuple[Any, Any]:
+    import inspect
+
+    from controllers.mpc import LexMPC
+
+    if "compensation" not in inspect.signature(LexMPC.__init__).parameters:
+        raise ControllerUnavailable("LexMPC has no actuator compensation option")
+    return env, LexMPC("strict", env=env, compensation="auto")
+
+
+def _pretrained(name: str, shielded: bool) -> Callable[[Any], tuple[Any, Any]]:
+    def build(env: Any) -> tuple[Any, Any]:
+        try:
+            from training import load_pretrained
+        except ImportError as err:
+            raise ControllerUnavailable(f"training.load_pretrained is missing: {err}") from err
+        try:
+            agent = load_pretrained(name)
+        except (FileNotFoundError, KeyError, ValueError) as err:
+            raise ControllerUnavailable(f"pretrained agent {name!r}: {err}") from err
+        if shielded:
+            from controllers.shield import MPCShield
+
+            mode = getattr(agent, "shield_mode", None) or "project"
+            env = MPCShield(env, mode=mode)
+        return env, agent
+
+    return build
+
+
+CONTROLLERS: dict[str, ControllerSpec] = {spec.name: spec for spec in (
+    ControllerSpec("lexmpc-strict", "LexMPC, strict passenger-safety limit, LexP (10)",
+                   _lexmpc("strict")),
+    ControllerSpec("lexmpc-at-all-cost", "LexMPC, avoid collisions at all cost, LexP (8)",
+                   _lexmpc("at_all_cost")),
+    ControllerSpec("lexmpc-by-kind", "LexMPC, (8) for people, (10) for objects (Sec. IV)",
+                   _lexmpc("by_kind")),
+    ControllerSpec("weighted-mpc", "weighted QP (11) approximating (10)", _weighted),
+    ControllerSpec("defensive-mpc", "defensive LexMPC around pedestrians (Sec. VII)",
+                   _defensive),
+    ControllerSpec("idm", "highway-env's Intelligent Driver Model with bus parameters", _idm),
+    ControllerSpec("ttc-brake", "cruise control + stop-line braking + TTC emergency brake",
+                   _ttc),
+    ControllerSpec("random+shield", "uniform random jerk inside the MPC shield",
+                   _random_shield),
+    ControllerSpec("sac", "SAC (pretrained), no shield", _pretrained("sac", False)),
+    ControllerSpec("sac+shield", "SAC (pretrained, trained with the shield) in the shield",
+                   _pretrained("sac-shield", True)),
+    ControllerSpec("ppo+shield", "PPO (pretrained, trained with the shield) in the shield",
+                   _pretrained("ppo-shield", True)),
+    ControllerSpec("imitation", "torch MLP imitating LexMPC strict (pretrained)",
+                   _pretrained("imitation", False)),
+    ControllerSpec("imitation+shield", "the imitation policy in the shield",
+                   _pretrained("imitation", True)),
+    ControllerSpec("lexmpc-compensated",
+                   "LexMPC strict with actuator delay/offset pre-compensation (Sec. VI)",
+                   _compensated),
+)}
+
+
+def controller_names() -> list[str]:
+    """Every controller name, in table order."""
+    return list(CONTROLLERS)
+
+
+def get_controller(name: str) -> ControllerSpec:
+    """The spec of ``name`` (``ValueError`` listing the valid names otherwise)."""
+    try:
+        return CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLERS)}"
+                         ) from None
+
+
+def availability(name: str, env: Any) -> str | None:
+    """None if ``name`` can be built on ``env``, else the reason it cannot."""
+    try:
+        get_controller(name).build(env)
+    except ControllerUnavailable as err:
+        return str(err)
+    return None
