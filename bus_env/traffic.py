@@ -73,7 +73,8 @@ class TrafficSpawn(_Spawn):
         brake_rate: hard-braking events per second of every car in the bus lane (Poisson).
         brake_decel: [min, max] deceleration of a hard braking (m/s^2).
         brake_duration: [min, max] duration of a hard braking (s); a car may stop meanwhile.
-        cut_in_probability: chance that a car of the lane left of the bus lane cuts in.
+        cut_in_probability: chance that a car of the lane left of the bus lane cuts in; such
+            a car starts 5-40 m behind the bus front, faster than the bus, and overtakes it.
         cut_in_gap: [min, max] its rear ahead of the bus front when it starts cutting in (m).
     """
 
@@ -661,17 +662,25 @@ class BusTrafficEnv(AbstractEnv):
         if frame.lanes > 1:
             n = count(tr.other_vehicles)
             placed: list[tuple[int, float]] = []
+            v_bus = self.dynamics.speed
             for _ in range(n):
                 lane = int(rng.integers(0, bus_lane))
-                s = front + draw(tr.other_span)
+                cuts = lane == bus_lane - 1 and rng.random() < tr.cut_in_probability
+                if cuts:  # starts beside or behind the bus and overtakes it
+                    s = front - float(rng.uniform(5.0, 40.0))
+                    hi = min(max(v_bus + 1.0, tr.other_speed[1]), frame.speed_limit)
+                    speed = float(rng.uniform(min(v_bus + 1.0, hi), hi))
+                else:
+                    s = front + draw(tr.other_span)
+                    speed = draw(tr.other_speed)
                 if s < half or s > frame.length - 20.0:
                     continue
                 if any(lane == ln and abs(s - sp) < 12.0 for ln, sp in placed):
                     continue
                 placed.append((lane, s))
-                car = self._car(s, lane, draw(tr.other_speed))
+                car = self._car(s, lane, speed)
                 car.randomize_behavior()
-                if lane == bus_lane - 1 and rng.random() < tr.cut_in_probability:
+                if cuts:
                     car.cut_in(draw(tr.cut_in_gap))
         ps = self.pedestrian_spawn
         if ps.per_km > 0.0:
@@ -729,9 +738,11 @@ class BusTrafficEnv(AbstractEnv):
         x0, v0 = dyn.position, dyn.speed
         s_c0 = bus.s_centre
         segments: list[Segment] = []
+        jolt = 0.0
         for k in range(self._substeps):
             road.act()
             road.step(sim_dt)
+            jolt = max(jolt, getattr(dyn, "stop_jolt", 0.0))
             self._sim_steps += 1
             t = self._sim_steps * sim_dt
             road.time = t
@@ -800,7 +811,7 @@ class BusTrafficEnv(AbstractEnv):
             "passenger_steps": steps + lat_steps, "passenger_falls": falls + lat_falls,
             "lateral_steps": lat_steps, "lateral_falls": lat_falls, "margin": margin,
             "arrived": arrived, "overshoot": overshoot, "missed": missed,
-            "stop_error": stop_error, "end_of_road": front >= frame.length,
+            "stop_error": stop_error, "end_of_road": front >= frame.length, "stop_jolt": jolt,
         }
 
     def _lateral_segments(self, segments: list[Segment], s0: float, v0: float
@@ -868,12 +879,16 @@ class BusTrafficEnv(AbstractEnv):
                 if isinstance(o, RoadPedestrian):
                     hw = hl = 0.5 * o.WIDTH
                     if o.state in ("waiting", "walking") and o.lat > o.lat_in:
-                        d = s - front
+                        # the distance they will have as an obstacle once in the corridor
+                        d = s - hl - front - bus_over - hl * hw * abs(
+                            frame.curvature_at(s)) - _BODY_MARGIN
                         if 0.0 <= d <= R:
                             peds.append((d, o.remaining()))
                         continue
                 gap = abs(lat - blat) - half_bus - hw
-                if gap >= margin or s + hl < rear:
+                # in the corridor: the bus's own (it may be off its lane's centre by a few dm on
+                # a curve) or its lane's, where pedestrians step in (RoadPedestrian.lat_in)
+                if (gap >= margin and abs(lat) - half_bus - hw >= margin) or s + hl < rear:
                     continue
                 d = s - hl - front
                 speed = 0.0
@@ -1007,8 +1022,11 @@ class BusTrafficEnv(AbstractEnv):
             "jerk": dyn.applied_jerk,
             "comfort_excess": r["comfort"][0],
             "comfort_excess_time": r["comfort"][1],
+            "comfort_excess_area": r["comfort"][2],
             "safety_excess": r["safety"][0],
             "safety_excess_time": r["safety"][1],
+            "safety_excess_area": r["safety"][2],
+            "stop_jolt": r["stop_jolt"],
             "passenger_steps": r["passenger_steps"],
             "passenger_falls": r["passenger_falls"],
             "passenger_min_margin": r["margin"],

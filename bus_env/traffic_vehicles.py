@@ -319,7 +319,8 @@ class RoadPedestrian(Landmark):
     side); a walking pedestrian moves towards the lane centre at ``walk_speed`` (m/s) and stops
     there, then leaves the road ``clear_time`` s after reaching the bus's corridor edge
     ``lat_in``. ``kind`` is "person" for one placed in the lane, "pedestrian" for one who
-    stepped in. ``state``: "waiting", "walking", "in_lane" or "gone".
+    stepped in. ``state``: "waiting", "walking", "in_lane", "stopped" (passed by the bus before
+    reaching its corridor) or "gone".
     """
 
     LENGTH = 0.6
@@ -359,7 +360,15 @@ class RoadPedestrian(Landmark):
         return self.time_to_step_in if self.state == "waiting" else 0.0
 
     def advance(self, t: float, dt: float, bus_front: float) -> None:
-        """Walk for ``dt`` s ending at time ``t`` (s), the bus front at ``bus_front`` (m)."""
+        """Walk for ``dt`` s ending at time ``t`` (s), the bus front at ``bus_front`` (m).
+
+        Nobody walks into the side of the bus: one not yet in its corridor when the bus front
+        passes stops where they are (state "stopped", as BusDecel-v0's pedestrians are gone
+        once passed).
+        """
+        if self.state in ("waiting", "walking") and self.s < bus_front:
+            self.state = "stopped"
+            return
         if self.state == "waiting":
             if self.steps_in and 0.0 <= self.s - bus_front <= self.trigger_distance:
                 self.state = "walking"

@@ -95,23 +95,39 @@ def _independent_rows(C: np.ndarray, candidates: list[tuple[int, int]]) -> list[
 
 
 def _one_sided(
-    C: np.ndarray, lower: np.ndarray, upper: np.ndarray
+    C: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    cache: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[int], int, dict[int, list[int]]]:
     """The finite bounds of lower <= C x <= upper as one-sided rows G x <= h.
 
     Returns (G, h, orig, nu, where): G stacks C's rows with a finite upper bound (the first
     ``nu``) and the negated rows with a finite lower bound; ``orig[g]`` is the row of C behind
-    row g of G and ``where[i]`` the rows of G that come from row i of C.
+    row g of G and ``where[i]`` the rows of G that come from row i of C. Everything but h
+    depends on C and on which bounds are finite only: with a ``cache`` (a dict owned by the
+    caller, for one C) it is built once per pattern of finite bounds.
     """
-    up_rows = np.flatnonzero(np.isfinite(upper))
-    lo_rows = np.flatnonzero(np.isfinite(lower))
-    G = np.vstack([C[up_rows], -C[lo_rows]])
+    fin_u = np.isfinite(upper)
+    fin_l = np.isfinite(lower)
+    key = (fin_u.tobytes(), fin_l.tobytes())
+    entry = None if cache is None else cache.get(key)
+    if entry is None:
+        up_rows = np.flatnonzero(fin_u)
+        lo_rows = np.flatnonzero(fin_l)
+        G = np.vstack([C[up_rows], -C[lo_rows]])
+        orig = np.concatenate([up_rows, lo_rows]).tolist()
+        where: dict[int, list[int]] = {}
+        for gi, i in enumerate(orig):
+            where.setdefault(i, []).append(gi)
+        entry = (G, up_rows, lo_rows, orig, up_rows.size, where)
+        if cache is not None:
+            if len(cache) >= 16:
+                cache.clear()
+            cache[key] = entry
+    G, up_rows, lo_rows, orig, nu, where = entry
     h = np.concatenate([upper[up_rows], -lower[lo_rows]])
-    orig = np.concatenate([up_rows, lo_rows]).tolist()
-    where: dict[int, list[int]] = {}
-    for gi, i in enumerate(orig):
-        where.setdefault(i, []).append(gi)
-    return G, h, orig, up_rows.size, where
+    return G, h, orig, nu, where
 
 
 def solve_active_set(
@@ -124,6 +140,7 @@ def solve_active_set(
     working_set: list[tuple[int, int]] | None = None,
     max_iter: int = 100,
     tol: float = 1e-10,
+    cache: dict | None = None,
 ) -> ActiveSetResult:
     """Solve the QP from the feasible point ``x0``.
 
@@ -135,6 +152,8 @@ def solve_active_set(
             typically the previous solve's final working set.
         max_iter: bound on active-set changes.
         tol: feasibility/step tolerance (relative to the scale of the bounds).
+        cache: a dict the caller keeps for repeated solves with the same C (structures
+            that depend on C and on which bounds are finite only; see ``_one_sided``).
     """
     x = np.array(x0, dtype=float)
     n = x.size
@@ -161,7 +180,7 @@ def solve_active_set(
     W = _independent_rows(C, candidates)
     # One-sided form of the finite bounds for the ratio test: G x <= h (see
     # solve_rank_one_chain); slack = h - G x is updated with every step.
-    G, slack, orig, nu, where_g = _one_sided(C, lower, upper)
+    G, slack, orig, nu, where_g = _one_sided(C, lower, upper, cache)
     slack -= G @ x
     excluded = [g for i, _ in W for g in where_g.get(i, ())]
     ratio = np.empty(len(orig))
@@ -404,6 +423,7 @@ def solve_rank_one_chain(
     skip_tol: float = 1e-12,
     max_iter: int = 100,
     tol: float = 1e-10,
+    cache: dict | None = None,
 ) -> ChainResult:
     """Lexicographically minimise (c_1^T y + r_1)^2, then (c_2^T y + r_2)^2, ... from y = 0.
 
@@ -434,6 +454,7 @@ def solve_rank_one_chain(
         working_set: constraint rows to try first at y = 0 (kept only if active there).
         max_iter: bound on active-set changes per task.
         tol: feasibility tolerance, as in :func:`solve_active_set`.
+        cache: as in :func:`solve_active_set`.
     """
     t, n = cs.shape
     m = C.shape[0]
@@ -460,7 +481,7 @@ def solve_rank_one_chain(
         q = r = np.zeros((n, 0))
     # One-sided form of the finite bounds for the ratio test: G y <= h, row g of G is
     # sign_g * C[orig_g].
-    G, slack, orig, nu, where_g = _one_sided(C, lower, upper)
+    G, slack, orig, nu, where_g = _one_sided(C, lower, upper, cache)
     excluded: list[int] = [g for i, _ in rows for g in where_g.get(i, ())]
     ratio = np.empty(len(orig))
     iterations = [0] * t
@@ -579,3 +600,197 @@ def _qr_of(A: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     qr, tau, _, _ = lapack.dgeqrf(A[:k].T)
     q, _, _ = lapack.dorgqr(qr, tau)
     return q, qr
+
+
+@dataclass
+class LeastViolationResult:
+    """Result of :func:`solve_least_violation`: point, working set of constraint rows
+    (index, side), iterations and whether the KKT conditions were met."""
+
+    y: np.ndarray
+    working_set: list[tuple[int, int]]
+    iterations: int
+    converged: bool
+
+
+def _first_zero_of_slope(
+    u: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, a_block: float
+) -> tuple[float, bool]:
+    """Exact line search of phi(a) = sum_i viol_i(u + a d)^2 on [0, a_block].
+
+    viol_i is the distance of u_i + a d_i from [lo_i, hi_i], so phi is convex, piecewise
+    quadratic and C^1 with breakpoints where a row reaches a bound; its slope
+    phi'(a) = 2 sum_i g_i(a) d_i, g_i = max(u_i + a d_i - hi_i, 0) - max(lo_i - u_i - a d_i, 0),
+    is piecewise linear and nondecreasing. Returns (a*, blocked): the first zero of phi' (by
+    linear interpolation on its piece, exact) or a_block if phi' < 0 up to there.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        brk = np.concatenate([(hi - u) / d, (lo - u) / d])
+    brk = brk[(brk > 0.0) & (brk < a_block)]
+    pts = np.sort(brk)
+    if np.isfinite(a_block):
+        pts = np.append(pts, a_block)
+    pts = np.concatenate([[0.0], pts])
+    U = u[:, None] + d[:, None] * pts[None, :]
+    slope = d @ (np.maximum(U - hi[:, None], 0.0) - np.maximum(lo[:, None] - U, 0.0))
+    up = np.flatnonzero(slope >= 0.0)
+    if up.size:
+        j = int(up[0])
+        if j == 0:
+            return 0.0, False
+        a0, a1, s0, s1 = pts[j - 1], pts[j], slope[j - 1], slope[j]
+        return float(a0 - s0 * (a1 - a0) / (s1 - s0)), False
+    if np.isfinite(a_block):
+        return float(a_block), True
+    # Beyond the last breakpoint phi' is linear with slope 2 sum of d_i^2 over the rows
+    # violated there (positive, since phi >= 0 cannot decrease forever).
+    a_last = pts[-1]
+    u_last = u + a_last * d
+    active = ((u_last > hi) & (d > 0.0)) | ((u_last < lo) & (d < 0.0))
+    curv = float(d[active] @ d[active])
+    if curv <= 0.0:
+        return float(a_last), False
+    return float(a_last - slope[-1] / curv), False
+
+
+def solve_least_violation(
+    A: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    M: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    working_set: list[tuple[int, int]] | None = None,
+    max_iter: int = 100,
+    tol: float = 1e-10,
+    cache: dict | None = None,
+) -> LeastViolationResult:
+    """Minimise the squared violation of lo <= M y <= hi subject to lower <= A y <= upper.
+
+    An inequality level of a lexicographic hierarchy (the paper's collision and comfort
+    levels, sum w^2 and sum s^2) without its slack variables: phi(y) = sum_i viol_i(M y)^2 is
+    convex, piecewise quadratic and continuously differentiable, so it is minimised by a
+    primal active-set method over the constraint rows A only, from the feasible y = 0:
+
+    * on the face {A_W p = 0} of the working set, the step p minimises the least-squares
+      objective of the rows violated at y (LAPACK ``dgelsy``, minimum norm, so directions the
+      objective does not see give no step);
+    * along p the step length is the exact minimiser of phi (:func:`_first_zero_of_slope`):
+      rows that become satisfied or violated on the way only change phi's piece, not the
+      working set -- the events that cost the slack formulation one iteration each (a slack
+      reaching 0, a row reaching its bound) cost nothing here;
+    * a constraint row that blocks the step joins W; at a stationary point the multipliers
+      (R mu = -Q1^T grad) decide which row leaves, as in :func:`solve_active_set`.
+
+    The optimum has the same (unique) violation vector as the slack formulation
+    min |s|^2, lo - s <= M y <= hi + s, s >= 0. Rows of M with two infinite bounds never
+    count.
+
+    Args:
+        A, lower, upper: constraint rows and bounds; y = 0 must satisfy them.
+        M, lo, hi: the rows whose violation is minimised and their bounds.
+        working_set: constraint rows to try first (kept only if active at y = 0).
+        max_iter: bound on iterations (steps and working-set changes).
+        tol: feasibility tolerance, as in :func:`solve_active_set`.
+        cache: as in :func:`solve_active_set` (for A).
+    """
+    n = A.shape[1]
+    m = A.shape[0]
+    y = np.zeros(n)
+    candidates: list[tuple[int, int]] = [(int(i), 0) for i in np.flatnonzero(lower == upper)]
+    if working_set:
+        seen = {i for i, _ in candidates}
+        lo_l, up_l = lower.tolist(), upper.tolist()
+        for i, side in working_set:
+            if side and i < m and i not in seen:
+                bound = up_l[i] if side > 0 else lo_l[i]
+                if abs(bound) <= 1e-3 * tol * (1.0 + abs(bound)):
+                    candidates.append((i, side))
+                    seen.add(i)
+    rows, _, _ = _factor_independent(A, candidates) if m else ([], None, None)
+    G, slack, orig, nu, where_g = _one_sided(A, lower, upper, cache)
+    excluded = [g for i, _ in rows for g in where_g.get(i, ())]
+    ratio = np.empty(len(orig))
+    row_scale = 1e-12 * float(np.abs(A).max(initial=0.0)) * n
+    Abuf = np.empty((n, n))
+    k = len(rows)
+    if k:
+        Abuf[:k] = A[[i for i, _ in rows]]
+    q = r = None
+    factored = False
+    u = np.zeros(M.shape[0])  # M y
+    lwork: dict[tuple[int, int], int] = {} if cache is None else cache.setdefault("lwork", {})
+    for it in range(max_iter):
+        above, below = u > hi, u < lo
+        viol_rows = above | below
+        if not viol_rows.any():
+            return LeastViolationResult(y, rows, it, True)  # no violation: optimal
+        resid = np.where(above, u - hi, 0.0) + np.where(below, u - lo, 0.0)
+        MV = M[viol_rows]
+        rV = resid[viol_rows]
+        if k and not factored:
+            q, r = _qr_complete(Abuf[:k].T)
+            factored = True
+        if k == n:
+            p = np.zeros(n)
+        else:
+            Z = q[:, k:] if k else None
+            B = MV @ Z if k else MV
+            shape = B.shape
+            lw = lwork.get(shape)
+            if lw is None:
+                lw = int(lapack.dgelsy_lwork(shape[0], shape[1], 1, 1e-12)[0])
+                lwork[shape] = lw
+            rhs = np.zeros(max(shape))
+            rhs[: shape[0]] = -rV
+            sol = lapack.dgelsy(B, rhs, np.zeros(shape[1], dtype=np.int32), 1e-12, lw)[0]
+            qv = sol[: shape[1]]
+            p = Z @ qv if k else qv
+        p_max = float(np.abs(p).max(initial=0.0))
+        if p_max <= 1e-12 * (1.0 + float(np.abs(y).max(initial=0.0))):
+            if not k:
+                return LeastViolationResult(y, rows, it, True)
+            grad = 2.0 * (rV @ MV)
+            mu = lapack.dtrtrs(r, -(q[:, :k].T @ grad), lower=0)[0].tolist()
+            worst, worst_val = -1, -1e-10 * (1.0 + float(np.abs(grad).max(initial=0.0)))
+            for j, (_, side) in enumerate(rows):
+                if side and side * mu[j] < worst_val:
+                    worst, worst_val = j, side * mu[j]
+            if worst < 0:
+                return LeastViolationResult(y, rows, it, True)
+            for gi in where_g.get(rows[worst][0], ()):
+                excluded.remove(gi)
+            del rows[worst]
+            Abuf[worst : k - 1] = Abuf[worst + 1 : k]
+            k -= 1
+            factored = False
+            continue
+        # Ratio test on the constraint rows, then the exact line search of phi up to there.
+        Gp = G @ p
+        if excluded:
+            Gp[excluded] = 0.0
+        g_block = -1
+        a_block = np.inf
+        if ratio.size:
+            ratio.fill(np.inf)
+            np.divide(slack, Gp, out=ratio, where=Gp > row_scale * p_max)
+            g_block = int(ratio.argmin())
+            a_block = max(float(ratio[g_block]), 0.0)
+            if not np.isfinite(a_block):
+                g_block = -1
+        d = M @ p
+        alpha, blocked = _first_zero_of_slope(u, d, lo, hi, a_block)
+        if alpha > 0.0:
+            y += alpha * p
+            slack -= alpha * Gp
+            u = M @ y
+        if blocked and g_block >= 0:
+            i_in = orig[g_block]
+            Abuf[k] = A[i_in]
+            rows.append((i_in, 1 if g_block < nu else -1))
+            excluded.extend(where_g[i_in])
+            k += 1
+            factored = False
+        elif alpha <= 0.0:
+            return LeastViolationResult(y, rows, it, False)  # no progress: let the caller
+    return LeastViolationResult(y, rows, max_iter, False)

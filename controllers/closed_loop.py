@@ -24,7 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from controllers.compensation import ActuatorPredictor, make_predictor, resolve_compensation
+from controllers.compensation import (
+    START_DISTANCE,
+    ActuatorPredictor,
+    make_predictor,
+    resolve_compensation,
+)
 from controllers.curvature import add_curve_limits
 from controllers.motion import interval_grid, time_to_grid_point
 from controllers.plan import Plan
@@ -70,6 +75,29 @@ CLOSED_LOOP_FEASIBILITY_TOLERANCE = 1e-3
 #: (dwelling at a bus stop, waiting at a red light) that received +1e-10 m/s^3 would leave rest
 #: and creep at 1e-11 m/s, so the dwell never completed (bus_env.scenario counts it at rest only).
 ROUND_OFF_JERK = 1e-6
+
+#: Below this speed (m/s) a bus whose plan only creeps is brought to rest (:func:`creep_guard`).
+CREEP_SPEED = 0.1
+
+
+def creep_guard(action: np.ndarray, speed: float, accel: float, plan: Plan, offset: float,
+                dt: float, action_scale: float) -> np.ndarray:
+    """Bring to rest, and keep there, a slow bus whose plan travels less than
+    ``START_DISTANCE`` (m) over the rest of its horizon: the acceleration is then kept <= 0.
+
+    Such a plan only creeps up to the obstacle or stop line ahead. The plans stop on it at a
+    grid point with a small positive acceleration left (the speed levels count grid points
+    only), and the 1 s grid cannot undo that in time: measured, the strict LexMPC stopped on a
+    person in ``mixed`` seed 2000003 and DefensiveMPC on 10 of 100 pedestrian episodes crept
+    3-6 mm into them at a few mm/s, collisions all. A jerk above -a / dt is then lowered to it.
+    """
+    if speed < CREEP_SPEED:
+        travel = float(plan.position[-1] - plan.state_at(offset)[0])
+        if travel < START_DISTANCE:
+            cap = -accel / (dt * action_scale)
+            if action[0] > cap:
+                return np.array([max(cap, -1.0)], dtype=np.float32)
+    return action
 
 
 def world_from_observation(field: Callable[[str], float],
@@ -126,6 +154,7 @@ class ClosedLoopMPC:
         self._last_plan: Plan | None = None
         self._last_time: float | None = None
         self._last_desired_speed = math.nan
+        self._last_static: tuple[float | None, float | None] | None = None
         self._offset = 0.0
         self.replans = 0  # plans solved by plan_from_observation (the others were followed)
         self.replan_tolerance = _finite("replan_tolerance", replan_tolerance)
@@ -233,7 +262,20 @@ class ClosedLoopMPC:
         if not np.all(same_inf):
             return False
         finite = np.isfinite(bound)
-        return bool(np.all(np.abs(bound[finite] - plan.obstacle[finite]) <= 100 * tol))
+        if np.all(np.abs(bound[finite] - plan.obstacle[finite]) <= 100 * tol):
+            return True
+        # A lead vehicle that behaves better than the worst case assumed for it loosens its
+        # bound at every period. The plan then stays feasible, and safe under the same
+        # assumption: follow it to its grid point (<= T) instead of re-planning every period,
+        # as long as the static obstacle and the stop line are the ones it was made for.
+        if world["lead"] is None or self._last_static is None:
+            return False
+        for now, then in zip((world["obstacle"], world["stop_line"]), self._last_static,
+                             strict=True):
+            if (now is None) != (then is None) or (
+                    now is not None and abs(now + x - then) > 100 * tol):
+                return False
+        return bool(np.all(bound[finite] >= plan.obstacle[finite] - 100 * tol))
 
     @property
     def last_plan(self) -> Plan | None:
@@ -267,6 +309,8 @@ class ClosedLoopMPC:
         )
         self._last_plan, self._last_time, self._offset = plan, t, 0.0
         self._last_desired_speed = world["desired_speed"]
+        self._last_static = ((world["obstacle"], world["stop_line"])
+                             if world["lead"] is not None else None)
         self.replans += 1
         return plan
 
@@ -310,6 +354,8 @@ class ClosedLoopMPC:
         if pred is None:
             plan = self.plan_from_observation(obs)
             action = self.action_from_plan(plan, self._field(obs, "accel"))
+            action = creep_guard(action, self._field(obs, "speed"), self._field(obs, "accel"),
+                                 plan, self._offset, self.dt, self.action_scale)
         else:
             plan = self.plan_from_observation(pred.predict(obs))
             a_next = float(plan.accel_at(self._offset + self.dt))
@@ -321,6 +367,7 @@ class ClosedLoopMPC:
         """Forget the previous plan (call at episode start)."""
         self._last_plan = None
         self._last_time = None
+        self._last_static = None
         self._offset = 0.0
         if self._predictor is not None:
             self._predictor.reset()

@@ -12,13 +12,19 @@ of the horizon, 0 <= v_{k/2} <= v_max (5). :meth:`CurvePreview.point_bounds` tur
 into a bound per half point that the lexicographic MPC enforces in place of v_max
 (``LexMPC.plan(..., curvature=...)``), as hard as (5). Where the bus will be at time t is not
 known before solving, so the bound is conservative: the bus centre is somewhere in
-[0, v_up (t + h)] ahead (it never reverses; v_up = max(v_0, v_max); h reaches to the next half
-point), and the bound at a half point is the smallest v_lim of every bin that starts in that
+[0, v_up (t + h) + one bin] ahead (it never reverses; v_up = max(v_0, v_max); h reaches to the
+next half point; the extra bin keeps the plan valid for the preview seen from a later
+position), and the bound at a half point is the smallest limit of every bin that starts in that
 range. Every planned speed at a half point then satisfies v² |κ| <= a_lat wherever the bus
 actually is (between half points up to the speed's variation within half an interval). It is
 conservative: once the bus could have reached a curve it must be at the curve's speed, even if
-it will only get there later, and it stays there until its centre has left the curve. Beyond the
-preview no curve is assumed.
+it will only get there later, and a curve's lowest limit holds over all of it, transitions
+included (:attr:`CurvePreview.curve_limits`): the bus does not need to brake while the
+curvature acts. Where the bus may be on a curve the comfort level of (8)/(10),
+|a_k| <= a_c + s_k, asks for |a_k| <= sqrt(a_c² - a_lat²) instead
+(:meth:`CurvePreview.comfort_bounds`), what the lateral budget leaves of a_c in the combined
+magnitude sqrt(a² + (v²κ)²); it is a level, not a hard bound, so avoiding a collision still
+comes first. Beyond the preview no curve is assumed.
 
 A limit the bus cannot meet any more (a curve first seen within its braking distance, a start
 on a curve too fast) would make the hard speed bounds infeasible. The bound is therefore never
@@ -159,9 +165,30 @@ class CurvePreview:
         lim = self.speed_limits
         return np.where(inside, lim[np.clip(i, 0, lim.size - 1)], math.inf)
 
+    @property
+    def curve_limits(self) -> np.ndarray:
+        """Per bin, the smallest limit of its curve: the run of consecutive curved bins it
+        belongs to (m/s; inf on straight bins). A curve's speed then holds from the start of
+        its entry transition to the end of its exit transition, so that the bus does not brake
+        or accelerate while the curvature already (still) acts: the combined acceleration
+        sqrt(a^2 + (v^2 k)^2) stays near the lateral budget."""
+        lim = self.speed_limits.copy()
+        curved = self.curvature > 0.0
+        i, n = 0, lim.size
+        while i < n:
+            if not curved[i]:
+                i += 1
+                continue
+            j = i
+            while j < n and curved[j]:
+                j += 1
+            lim[i:j] = lim[i:j].min()
+            i = j
+        return lim
+
     def reach_limits(self, reach: np.ndarray) -> np.ndarray:
-        """The smallest limit of every bin starting within ``reach`` m ahead (m/s)."""
-        lim = np.minimum.accumulate(self.speed_limits)
+        """The smallest curve limit of every bin starting within ``reach`` m ahead (m/s)."""
+        lim = np.minimum.accumulate(self.curve_limits)
         i = np.searchsorted(self.starts, np.asarray(reach, dtype=float), side="right") - 1
         return np.where(i >= 0, lim[np.clip(i, 0, lim.size - 1)], math.inf)
 
@@ -193,6 +220,18 @@ class CurvePreview:
         vm = v[:-1] + 0.375 * h * a[:-1] + 0.125 * h * a[1:]
         floor = np.maximum(np.concatenate([v[1:K], vm]), 0.0)
         return np.maximum(bound, floor)
+
+    def comfort_bounds(self, times: np.ndarray, v0: float, params: BusParams) -> np.ndarray:
+        """Bounds (m/s^2) for the comfort level |a_k| <= a_c (4) at t_1 .. t_{K-1}: where the
+        bus centre may be on a curve by then, sqrt(a_c^2 - a_lat^2), what the lateral budget
+        leaves of the comfort limit in the combined magnitude; a_c elsewhere."""
+        t = np.asarray(times, dtype=float)[1:-1]
+        s = self.settings
+        a_c = params.comfort_accel
+        room = math.sqrt(max(a_c * a_c - self.lateral_accel**2, 0.0))
+        curved = np.where(self.curvature > 0.0, self.starts, math.inf).min()
+        reach = max(v0, params.max_speed) * t + s.reach_margin + self.bin_length
+        return np.where(reach >= curved, room, a_c)
 
     def admits(self, plan: Plan, elapsed: float, tolerance: float = 1e-3) -> bool:
         """Whether a plan, ``elapsed`` s into it, keeps v² |κ| within the budget at its

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from bus_env.params import BusParams
-from controllers.closed_loop import world_from_observation
+from controllers.closed_loop import creep_guard, world_from_observation
 from controllers.compensation import ActuatorPredictor, make_predictor
 from controllers.lexqp import Level, LexQP, LexSettings
 from controllers.motion import AffineMotion, interval_grid, time_to_grid_point
@@ -262,6 +262,12 @@ class DefensiveMPC:
             :class:`controllers.mpc.LexMPC` (``"auto"``: the env's actuator model; both plans
             are made from the observation predicted ``delay`` s ahead,
             :mod:`controllers.compensation`).
+        speed_levels: the optimistic LexMPC's speed levels (``controllers.mpc``). Default
+            ``"settling"``: the optimistic plan is followed between grid points (as LexMPC's
+            closed loop does; re-planning every period cost ~5 ms per decision and a lag), and
+            with the paper's ``"boundary"`` levels a followed plan that reaches v_des while
+            still accelerating rings at +-a_c (the end of Fig. 9: measured |a| = a_c + 3e-6
+            alternating every second). The paper's Fig. 9 result is the same with both.
 
     Attributes after each :meth:`predict`: ``last_choice`` (``"optimistic"`` when the optimistic
     plan is taken because no pedestrian is seen or it passes the pedestrian in time,
@@ -270,7 +276,8 @@ class DefensiveMPC:
     """
 
     def __init__(self, env: Any = None, policy: str = "strict", params: BusParams | None = None,
-                 config: DefensiveConfig | None = None, compensation: Any = "auto") -> None:
+                 config: DefensiveConfig | None = None, compensation: Any = "auto",
+                 speed_levels: str = "settling") -> None:
         cfg = config or DefensiveConfig()
         if cfg.policy != policy:
             cfg = DefensiveConfig(policy, cfg.pass_margin, cfg.stop_margin,
@@ -278,7 +285,8 @@ class DefensiveMPC:
         self.config = cfg
         self.params = params or BusParams()
         self.optimistic = LexMPC(cfg.policy, params=self.params,
-                                 lead_brake_decel=cfg.lead_brake_decel, gap=cfg.gap)
+                                 lead_brake_decel=cfg.lead_brake_decel, gap=cfg.gap,
+                                 speed_levels=speed_levels)
         self.env = None
         self.dt = 0.1
         self.action_scale = 10.0
@@ -293,7 +301,8 @@ class DefensiveMPC:
         # the optimistic LexMPC with the same jerk rows as the pessimistic one
         self.optimistic_env = LexMPC(cfg.policy, params=self.params, env=env,
                                      lead_brake_decel=cfg.lead_brake_decel,
-                                     gap=cfg.gap, compensation=None) if env is not None \
+                                     gap=cfg.gap, compensation=None,
+                                     speed_levels=speed_levels) if env is not None \
             else self.optimistic
         self.compensation = compensation
         self._predictor: ActuatorPredictor | None = None
@@ -310,6 +319,8 @@ class DefensiveMPC:
         self.last_optimistic: Plan | None = None
         self.last_pessimistic: Plan | None = None
         self._prev: dict[str, tuple[float, Plan]] = {}
+        self._plan_offset = 0.0
+        self.optimistic_env.reset()
         if self._predictor is not None:
             self._predictor.reset()
 
@@ -332,15 +343,21 @@ class DefensiveMPC:
         first = time_to_grid_point(t, self.params.T)
         world = world_from_observation(f)
         obstacle, stop, lead = world["obstacle"], world["stop_line"], world["lead"]
-        is_person = world["obstacle_is_person"]
         v, a, vdes = f("speed"), f("accel"), world["desired_speed"]
-        opt = self.optimistic_env.plan(v, a, vdes, obstacle, stop_line=stop, lead=lead,
-                                       obstacle_is_person=is_person, first_interval=first,
-                                       initial_guess=self._guess("opt", t, first))
-        self._prev["opt"] = (t, opt)
+        # the optimistic plan is followed while it stays valid, as LexMPC's closed loop does
+        # (controllers.closed_loop: re-planning each period would turn it into a lag)
+        if self.env is not None:
+            opt = self.optimistic_env.plan_from_observation(obs)
+            offset = float(self.optimistic_env._offset)
+        else:
+            opt = self.optimistic.plan(v, a, vdes, obstacle, stop_line=stop, lead=lead,
+                                       obstacle_is_person=world["obstacle_is_person"],
+                                       first_interval=first)
+            offset = 0.0
         self.last_optimistic = opt
         self.last_pessimistic = None
         plan, choice = opt, "optimistic"
+        x_now = float(opt.state_at(offset)[0]) if offset > 0.0 else 0.0
         # Pedestrians the optimistic plan does not pass before they could be in the lane: the
         # next one (Sec. VII) and, beyond the paper's heuristic, the one behind it, who may
         # already be walking when the first is passed (then in region V on first sight).
@@ -349,17 +366,18 @@ class DefensiveMPC:
             if prefix + "_present" in idx and f(prefix + "_present") > 0.5:
                 d_ped = f(prefix + "_distance")
                 t_in = f(prefix + "_time_to_step_in")
-                if float(opt.state_at(t_in)[0]) < d_ped + self.config.pass_margin:
+                if float(opt.state_at(offset + t_in)[0]) - x_now < d_ped + self.config.pass_margin:
                     threats.append((d_ped, t_in))
         if threats:
             pess = self._pessimistic(v, a, vdes, obstacle, stop, lead, threats, first, t)
             self.last_pessimistic = pess
             if pess.status != "infeasible" and bool(np.all(pess.collision_slack <= 1e-4)):
-                plan, choice = pess, "pessimistic"
+                plan, choice, offset = pess, "pessimistic", 0.0
             else:
                 choice = "none"
         self.last_choice = choice
         self.last_plan = plan
+        self._plan_offset = offset
         return plan
 
     def _pessimistic(self, v: float, a: float, vdes: float, obstacle: float | None,
@@ -388,9 +406,10 @@ class DefensiveMPC:
         self._prev["pess"] = (t, plan)
         return plan
 
-    def action_from_plan(self, plan: Plan, accel: float) -> np.ndarray:
-        """Normalised jerk making the acceleration follow the plan over one control period."""
-        jerk = (float(plan.accel_at(self.dt)) - accel) / self.dt
+    def action_from_plan(self, plan: Plan, accel: float, offset: float = 0.0) -> np.ndarray:
+        """Normalised jerk making the acceleration follow the plan over one control period,
+        ``offset`` s into it, from the acceleration ``accel`` (m/s^2)."""
+        jerk = (float(plan.accel_at(offset + self.dt)) - accel) / self.dt
         return np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)], dtype=np.float32)
 
     def predict(self, observation: np.ndarray, state: Any = None,
@@ -410,9 +429,15 @@ class DefensiveMPC:
         pred = self._predictor
         if pred is None:
             plan = self.decide(obs)
-            action = self.action_from_plan(plan, float(plan.accel[0]))
+            off = self._plan_offset
+            action = self.action_from_plan(plan, float(obs[self._index["accel"]]), off)
+            action = creep_guard(action, float(obs[self._index["speed"]]),
+                                 float(obs[self._index["accel"]]), plan, off, self.dt,
+                                 self.action_scale)
         else:
             plan = self.decide(pred.predict(obs))
-            a_next, travel = float(plan.accel_at(self.dt)), float(plan.position[-1])
-            action = self.action_from_plan(plan, pred.command_accel(a_next, travel))
+            off = self._plan_offset
+            a_next = float(plan.accel_at(off + self.dt))
+            travel = float(plan.position[-1] - plan.state_at(off)[0])
+            action = self.action_from_plan(plan, pred.command_accel(a_next, travel), off)
         return (action[None, :] if batch else action), state

@@ -56,7 +56,12 @@ from typing import Literal
 import numpy as np
 import proxsuite
 
-from controllers.active_set import solve_active_set, solve_rank_one, solve_rank_one_chain
+from controllers.active_set import (
+    solve_active_set,
+    solve_least_violation,
+    solve_rank_one,
+    solve_rank_one_chain,
+)
 
 _PQP = proxsuite.proxqp
 _INF = np.inf
@@ -105,6 +110,9 @@ class LexSettings:
         rank_one: solve one-row equality tasks (the speed levels of the paper's LexPs) with
             the closed-form rank-one active set :func:`controllers.active_set.solve_rank_one`
             (active-set backend only); False uses the general QP path for them as well.
+        implicit_slacks: solve inequality levels without slack variables
+            (:func:`controllers.active_set.solve_least_violation`, active-set backend only),
+            with the slack QP as the fallback; False: the slack QP only.
     """
 
     backend: Literal["active_set", "proxsuite"] = "active_set"
@@ -115,6 +123,7 @@ class LexSettings:
     skip_tol: float = 1e-12
     rank_tol: float = 1e-10
     rank_one: bool = True
+    implicit_slacks: bool = True
 
 
 @dataclass
@@ -237,6 +246,7 @@ class _ActiveSetLevelQP:
         self.n, self.m = H.shape[0], C.shape[0]
         self.max_iter = max(settings.max_iter, 4 * (self.n + self.m))
         self.working_set: list[tuple[int, int]] = []
+        self.cache: dict = {}
 
     def solve(
         self,
@@ -253,7 +263,8 @@ class _ActiveSetLevelQP:
         """
         start = np.zeros(self.n) if x0 is None else x0
         ws = self.working_set if not hint else hint + self.working_set
-        res = solve_active_set(self.H, g, self.C, lower, upper, start, ws, max_iter=self.max_iter)
+        res = solve_active_set(self.H, g, self.C, lower, upper, start, ws, max_iter=self.max_iter,
+                               cache=self.cache)
         self.working_set = res.working_set
         return res.x, res.converged, res.iterations
 
@@ -287,6 +298,18 @@ def _is_rank_one(level: Level) -> bool:
 
 
 @dataclass
+class _ImplicitLevel:
+    """An inequality level for :func:`controllers.active_set.solve_least_violation`: its
+    fixed rows A and own rows M in the level's free coordinates, and its warm start."""
+
+    A: np.ndarray
+    M: np.ndarray
+    max_iter: int
+    working_set: list[tuple[int, int]] = field(default_factory=list)
+    cache: dict = field(default_factory=dict)
+
+
+@dataclass
 class _Chain:
     """A run of one-row equality tasks (levels start..stop-1), solved as one active set.
 
@@ -296,6 +319,7 @@ class _Chain:
         cs, M: the tasks' rows in Z's coordinates and in z.
         free, pins: per task, freedom left on entry / its row removes a dimension.
         working_set: the run's final working set of the previous solve (a warm start).
+        cache: the solver's structures of G (``controllers.active_set._one_sided``).
     """
 
     start: int
@@ -308,6 +332,7 @@ class _Chain:
     pins: list[bool]
     max_iter: int
     working_set: list[tuple[int, int]] = field(default_factory=list)
+    cache: dict = field(default_factory=dict)
 
 
 class LexQP:
@@ -379,6 +404,7 @@ class LexQP:
         if self.settings.backend not in ("active_set", "proxsuite"):
             raise ValueError(f"unknown backend {self.settings.backend!r}")
         self._qps: dict[int, _LevelQP | _ActiveSetLevelQP] = {}
+        self._implicit: dict[int, _ImplicitLevel] = {}
         # Runs of one-row equality tasks, solved as one chain (solve_rank_one_chain).
         self._chains: dict[int, _Chain] = {}
         if self.settings.backend == "active_set" and self.settings.rank_one:
@@ -390,12 +416,16 @@ class LexQP:
                 if j > i:
                     Z0 = self._Z[i]
                     M = np.vstack([lv.matrix for lv in self.levels[i:j]])
+                    cs = M @ Z0
+                    tiny = (np.linalg.norm(cs, axis=1)
+                            <= self.settings.rank_tol * np.linalg.norm(M, axis=1))
+                    cs[tiny] = 0.0  # round-off: no freedom in these tasks' directions
                     self._chains[i] = _Chain(
                         start=i,
                         stop=j,
                         Z=Z0,
                         G=self._fixed_rows[i] @ Z0,
-                        cs=M @ Z0,
+                        cs=cs,
                         M=M,
                         free=[dims[k] > 0 for k in range(i, j)],
                         pins=[dims[k + 1] < dims[k] for k in range(i, j)],
@@ -440,7 +470,10 @@ class LexQP:
     ) -> _RankOneLevelQP:
         qp = self._qps.get(key)
         if qp is None:
-            qp = _RankOneLevelQP((M @ Z)[0], fixed @ Z, self.settings)
+            c = (M @ Z)[0]
+            if np.linalg.norm(c) <= self.settings.rank_tol * np.linalg.norm(M):
+                c = np.zeros_like(c)  # round-off: the level has no freedom left
+            qp = _RankOneLevelQP(c, fixed @ Z, self.settings)
             self._qps[key] = qp
         return qp  # type: ignore[return-value]
 
@@ -489,7 +522,19 @@ class LexQP:
                 checked.append((_vector(f"{level.name}.lower", data[0], m_i),
                                 _vector(f"{level.name}.upper", data[1], m_i)))
             else:
-                checked.append(_vector(f"{level.name}.target", data, m_i, finite=True))
+                # Shape here, finiteness of all targets at once below (one check, not one
+                # per level: a LexP of the paper has N of them).
+                vec = np.asarray(data, dtype=float)
+                if vec.shape != (m_i,):
+                    raise ValueError(f"{level.name}.target must have shape ({m_i},), "
+                                     f"got {vec.shape}")
+                checked.append(vec)
+        targets = [v for lv, v in zip(self.levels, checked, strict=True)
+                   if lv.kind == "equality"]
+        if targets and not np.isfinite(np.concatenate(targets)).all():
+            for lv, v in zip(self.levels, checked, strict=True):
+                if lv.kind == "equality":
+                    _vector(f"{lv.name}.target", v, v.size, finite=True)  # raises, naming it
         level_data = checked
         # Particular point on E z = e, moved towards the initial guess within the free space.
         z = self._E_pinv @ e if e.size else np.zeros(self.n)
@@ -730,7 +775,7 @@ class LexQP:
             ws = hint + ws
         res = solve_rank_one_chain(
             chain.cs, r_start, chain.G, flo - Rz, fhi - Rz, chain.free, chain.pins, ws,
-            skip_tol=st.skip_tol, max_iter=chain.max_iter,
+            skip_tol=st.skip_tol, max_iter=chain.max_iter, cache=chain.cache,
         )
         z_new = z + chain.Z @ res.y
         r_new = chain.M @ z_new - b
@@ -779,6 +824,26 @@ class LexQP:
         Rz = fixed @ z
         Mz = M @ z
         viol0 = _violation(Mz, lo, hi)
+        if st.backend == "active_set" and st.implicit_slacks:
+            # Without slack variables (solve_least_violation); the slack QP below only if its
+            # result is not accepted.
+            lv = self._implicit.get(id(qp))
+            if lv is None:
+                lv = self._implicit[id(qp)] = _ImplicitLevel(fixed @ Z, M @ Z, max(
+                    st.max_iter, 4 * (d + fixed.shape[0] + m)))
+            res = solve_least_violation(lv.A, flo - Rz, fhi - Rz, lv.M, lo - Mz, hi - Mz,
+                                        lv.working_set, max_iter=lv.max_iter, cache=lv.cache)
+            if res.converged:
+                z_new = z + Z @ res.y
+                viol_new = _violation(M @ z_new, lo, hi)
+                if (
+                    np.all(np.isfinite(z_new))
+                    and np.max(_violation(fixed @ z_new, flo, fhi), initial=0.0) <= st.accept_tol
+                    and viol_new @ viol_new <= viol0 @ viol0 + 1e-12
+                ):
+                    lv.working_set = res.working_set
+                    return z_new, viol_new, res.iterations, True, True
+            lv.working_set = []
         lower = np.concatenate([flo - Rz, np.full(m, -_INF), lo - Mz, np.zeros(m)])
         upper = np.concatenate([fhi - Rz, hi - Mz, np.full(m, _INF), np.full(m, _INF)])
         x0 = np.concatenate([np.zeros(d), viol0])

@@ -14,6 +14,19 @@ policy          hard constraints (besides (5), (6))              levels, highest
 =============== ================================================ ==============================
 
 Each speed level (v_k - v_des)^2 is its own level, as the paper writes it, not a weighted sum.
+
+Beyond the paper, ``speed_levels="settling"``. The paper's levels see the speed at the grid
+points only, and with the acceleration continuous each level k fixes a_k so that v_k hits v_des
+exactly: a bus that reaches v_des while still accelerating (a_0 = A != 0 at a grid point)
+gets a_k = (-1)^k A from then on, a ringing of the acceleration that never decays (and with
+v_des = v_max the mid-interval bounds (5) turn it into a limit cycle: measured in closed loop
+from 0.8 v_des, v alternating between 10.73 and 11.01 m/s and a between +-1.23 and +-0.67 m/s^2
+for as long as the run lasts). The paper's figures start at v_des with a = 0, where this never
+shows. The settling levels measure instead the speed the bus would reach if its acceleration
+ramped to 0 over the next interval, v_k + T_{k+1} a_k / 2 (for k = N, a_N = 0: the same
+level): once met, the next level's best a_{k+1} is 0, so the speed settles on v_des in two
+intervals without ringing. The structure of the levels is unchanged (level k still depends on
+a_0..a_k only). ``plan()`` defaults to the paper's levels, which the reference plans check.
 Hard constraints everywhere: 0 <= v_{k/2} <= v_max for k = 1..2K-1 (5), v_K = 0 (6), a_K = 0 (6,
 eliminated). When a hard set is infeasible (an obstacle closer than any admissible stop, an
 initial deceleration the bound cannot absorb), the solver returns the least-violating plan and
@@ -44,14 +57,17 @@ import numpy as np
 
 from bus_env.params import BusParams
 from controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
-from controllers.curvature import CurvePreview
 from controllers.closed_loop import lead_vehicle_bound as lead_vehicle_bound  # re-exported
+from controllers.curvature import CurvePreview
 from controllers.lexqp import Level, LexQP, LexSettings, LexSolution
 from controllers.motion import AffineMotion, interval_grid
 from controllers.plan import Plan
 from controllers.warm_start import stop_profiles
 
 POLICIES = ("strict", "at_all_cost", "comfort", "by_kind")
+#: ``"boundary"``: the paper's speed levels (v_k - v_des)^2 (3); ``"settling"``:
+#: (v_k + T_{k+1} a_k / 2 - v_des)^2, see the module docstring.
+SPEED_LEVELS = ("boundary", "settling")
 
 
 class _Formulation:
@@ -65,6 +81,7 @@ class _Formulation:
         accel_bounds: tuple[float, float] | None,
         max_jerk: float | None,
         settings: LexSettings,
+        speed_levels: str = "boundary",
     ) -> None:
         self.policy = policy
         self.params = params
@@ -113,7 +130,7 @@ class _Formulation:
             lo_a, hi_a = max(lo_a, accel_bounds[0]), min(hi_a, accel_bounds[1])
         self.accel_lo, self.accel_hi = lo_a, hi_a
         # Braking decelerations of the candidate starts (controllers.warm_start).
-        self.stop_decels = sorted({min(b, -lo_a) for b in (a_c, a_max) if min(b, -lo_a) > 0})
+        self.stop_decels = (min(a_c, -lo_a), min(a_max, -lo_a))
         self.max_jerk = max_jerk
         self.X_const = (Xv[1:], Xa[1:])
         self.V_const = (Vv[1:], Va[1:])
@@ -123,7 +140,12 @@ class _Formulation:
         if policy in ("strict", "at_all_cost"):
             levels.append(Level("comfort", Aq[1:K], "inequality"))
         for k in range(1, K + 1):
-            levels.append(Level(f"v{k}", V[k : k + 1], "equality"))
+            row = V[k : k + 1]
+            if speed_levels == "settling" and k < K:
+                # v_k + T_{k+1} a_k / 2: the speed reached if a ramps to 0 over the next
+                # interval (a_0's coefficient in a_k, k >= 1, is 0: the constant is unchanged)
+                row = row + 0.5 * m.intervals[k] * Aq[k : k + 1]
+            levels.append(Level(f"v{k}", row, "equality"))
         self.levels = levels
         self.solver = LexQP(
             n, eq_matrix=self.eq_row, ineq_matrix=C, levels=levels, settings=settings
@@ -131,7 +153,7 @@ class _Formulation:
 
     def solve(
         self, v0: float, a0: float, vdes: float, x_obs: np.ndarray, guess: np.ndarray | None,
-        speed_bound: np.ndarray | None = None,
+        speed_bound: np.ndarray | None = None, comfort_bound: np.ndarray | None = None,
     ) -> LexSolution:
         p = self.params
         K, n = self.K, self.n
@@ -159,13 +181,16 @@ class _Formulation:
             if level.name == "collision":
                 data.append((np.full(K, -math.inf), x_obs - xc))
             elif level.name == "comfort":
-                data.append((np.full(n, -p.comfort_accel), np.full(n, p.comfort_accel)))
+                if comfort_bound is None:
+                    data.append((np.full(n, -p.comfort_accel), np.full(n, p.comfort_accel)))
+                else:  # per-point comfort bounds (on curves, controllers.curvature)
+                    data.append((-comfort_bound, comfort_bound))
             else:
                 k = int(level.name[1:])
                 data.append(
                     np.array([vdes - (self.V_const[0][k - 1] * v0 + self.V_const[1][k - 1] * a0)])
                 )
-        starts = stop_profiles(self.motion.intervals, v0, a0, self.stop_decels)
+        starts = stop_profiles(self.motion.intervals, v0, a0, self.stop_decels, x_obs)
         if starts:  # candidate starts for the slack levels; the solver keeps the best
             guess = np.vstack(([guess] if guess is not None else []) + starts)
         return self.solver.solve(e, np.concatenate(lo), np.concatenate(hi), data, guess)
@@ -231,6 +256,8 @@ class LexMPC(ClosedLoopMPC):
             nothing for an ideal one), ``None`` / ``"off"``, or an ``ActuatorModel``-like
             object (``delay`` s, ``offset`` m/s^2; e.g. an identified ``ActuatorEstimate``),
             a dict or a ``(delay, offset)`` pair.
+        speed_levels: ``"boundary"`` (the paper's (3), default) or ``"settling"`` (levels on
+            v_k + T_{k+1} a_k / 2, no acceleration ringing in closed loop; module docstring).
     """
 
     def __init__(
@@ -245,9 +272,14 @@ class LexMPC(ClosedLoopMPC):
         replan_tolerance: float = 1e-3,
         settings: LexSettings | None = None,
         compensation: Any = "auto",
+        speed_levels: str = "boundary",
     ) -> None:
         if policy not in POLICIES:
             raise ValueError(f"unknown policy {policy!r}; choose from {POLICIES}")
+        if speed_levels not in SPEED_LEVELS:
+            raise ValueError(f"unknown speed_levels {speed_levels!r}; choose from "
+                             f"{SPEED_LEVELS}")
+        self.speed_levels = speed_levels
         self.policy = policy
         self.params = params or BusParams()
         self.settings = settings or LexSettings()
@@ -268,7 +300,8 @@ class LexMPC(ClosedLoopMPC):
         f = self._formulations.get(key)
         if f is None:
             f = _Formulation(
-                policy, intervals, self.params, self._accel_bounds, self._max_jerk, self.settings
+                policy, intervals, self.params, self._accel_bounds, self._max_jerk, self.settings,
+                self.speed_levels,
             )
             self._formulations[key] = f
         return f
@@ -298,7 +331,8 @@ class LexMPC(ClosedLoopMPC):
             first_interval: time to the next grid point (s) in (0, T]; None for the paper's grid.
             initial_guess: accelerations a_1..a_{K-1} to warm-start from.
             curvature: a preview of the lane's curvature ahead; its curve speed limits bound
-                the speeds of (5) at every half point (``controllers.curvature``).
+                the speeds of (5) at every half point and the comfort level's |a_k| <= a_c
+                shrinks where the bus may be on a curve (``controllers.curvature``).
         """
         t0 = time.perf_counter()
         v0 = _finite("speed", speed)
@@ -310,8 +344,9 @@ class LexMPC(ClosedLoopMPC):
         x_obs = self.obstacle_bounds(f.motion.times, obstacle, stop_line, lead)
         if initial_guess is not None and len(initial_guess) != f.n:
             initial_guess = None
-        bound = None
+        bound = comfort = None
         if curvature is not None:
             bound = curvature.point_bounds(f.motion.times, v0, a0, self.params)
-        sol = f.solve(v0, a0, vdes, x_obs, initial_guess, bound)
+            comfort = curvature.comfort_bounds(f.motion.times, v0, self.params)
+        sol = f.solve(v0, a0, vdes, x_obs, initial_guess, bound, comfort)
         return f.to_plan(sol, v0, a0, x_obs, policy, t0, self.feasibility_tolerance)

@@ -23,12 +23,12 @@ before the next one, and the speed levels leave a unique point.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
 
 
-def stop_profile(intervals: np.ndarray, v0: float, a0: float, decel: float) -> np.ndarray | None:
+def stop_profile(
+    intervals: np.ndarray, v0: float, a0: float, decel: float
+) -> tuple[np.ndarray, np.ndarray] | None:
     """Accelerations a_1..a_{K-1} (m/s^2) of braking at ``decel`` (m/s^2 > 0) to a stop.
 
     Args:
@@ -36,8 +36,9 @@ def stop_profile(intervals: np.ndarray, v0: float, a0: float, decel: float) -> n
         v0, a0: current speed (m/s) and acceleration (m/s^2).
         decel: the braking deceleration b: a_k = -b until the exact stop.
 
-    Returns None when the bus cannot come to rest within the horizon this way (or would
-    have to reverse).
+    Returns (u, x): the accelerations and the positions x_1..x_K (m, x_0 = 0) by (15), or
+    None when the bus cannot come to rest within the horizon this way or would reverse (a
+    speed below 0 at a boundary or mid-interval point, (5)).
     """
     if not decel > 0.0:
         raise ValueError(f"decel must be > 0, got {decel!r}")
@@ -49,22 +50,61 @@ def stop_profile(intervals: np.ndarray, v0: float, a0: float, decel: float) -> n
         a_stop = -(2.0 * v_prev + h[j - 1] * a_prev) / (h[j - 1] + h[j])
         if -decel <= a_stop <= decel:
             u[j - 1] = a_stop
-            return np.array(u)
+            break
         v_next = v_prev + 0.5 * h[j - 1] * (a_prev - decel)
         if v_next < 0.0:
             return None
         u[j - 1] = -decel
         v_prev, a_prev = v_next, -decel
-    return None
+    else:
+        return None
+    # Positions and speeds by (15): x_{k+1} = x_k + h v_k + h^2/3 a_k + h^2/6 a_{k+1},
+    # v_{k+1/2} = v_k + 3/8 h a_k + 1/8 h a_{k+1}.
+    x = [0.0] * K
+    xk, vk, ak = 0.0, float(v0), float(a0)
+    floor = -1e-12 * (1.0 + abs(vk))
+    for k in range(K):
+        a_next = u[k] if k < K - 1 else 0.0
+        hk = h[k]
+        if vk + 0.375 * hk * ak + 0.125 * hk * a_next < floor:
+            return None
+        xk += hk * vk + hk * hk / 3.0 * ak + hk * hk / 6.0 * a_next
+        vk += 0.5 * hk * (ak + a_next)
+        if vk < floor:
+            return None
+        ak = a_next
+        x[k] = xk
+    return np.array(u), np.array(x)
 
 
 def stop_profiles(
-    intervals: np.ndarray, v0: float, a0: float, decels: Sequence[float]
+    intervals: np.ndarray,
+    v0: float,
+    a0: float,
+    decels: tuple[float, float],
+    x_bound: np.ndarray | None = None,
+    steps: int = 8,
 ) -> list[np.ndarray]:
-    """:func:`stop_profile` for each deceleration in ``decels`` that admits one."""
-    out = []
-    for b in decels:
-        u = stop_profile(intervals, v0, a0, b)
-        if u is not None:
-            out.append(u)
-    return out
+    """Candidate start: a stopping profile with a deceleration from ``decels[0]`` to ``[1]``.
+
+    The gentlest of ``steps + 1`` evenly spaced decelerations whose positions stay within
+    ``x_bound`` (m, per boundary t_1..t_K; None: no bound), i.e. without collision, or, if
+    none does, the hardest one: among them the start closest to the optimum of the comfort
+    level of (10) and (8). Returns a list of zero or one profile.
+    """
+    lo, hi = float(decels[0]), float(decels[1])
+    if not 0.0 < lo <= hi:
+        raise ValueError(f"decels must satisfy 0 < low <= high, got {decels!r}")
+    bound = np.inf if x_bound is None else np.asarray(x_bound, dtype=float)
+    last = None
+    for i in range(steps + 1):
+        b = lo + (hi - lo) * i / steps if steps else hi
+        r = stop_profile(intervals, v0, a0, b)
+        if r is None:
+            continue
+        last = r[0]
+        if np.all(r[1] <= bound):
+            return [r[0]]
+        if hi <= lo:
+            break
+    return [] if last is None else [last]

@@ -69,6 +69,7 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("speed_ratio", "v/v_des", "{:.3f}"),
     ("travel_time", "time s", "{:.1f}"),
     ("stop_error", "stop err m", "{:.2f}"),
+    ("red_light_violations", "red run", "{:.2f}"),
     ("region_v_time", "region V s", "{:.2f}"),
     ("shield_interventions", "shield", "{:.1f}"),
     ("decision_ms_median", "ms med", "{:.3f}"),
@@ -113,9 +114,10 @@ def run_chunk(chunk: Chunk) -> ChunkResult:
     t_start = time.perf_counter()
     suite = chunk.suite
     out = ChunkResult(chunk.controller, suite.name)
-    env = suite.make_env()
+    spec = get_controller(chunk.controller)
+    env = suite.make_env(spec.env_config)
     try:
-        env, policy = get_controller(chunk.controller).build(env)
+        env, policy = spec.build(env)
     except ControllerUnavailable as err:
         env.close()
         out.unavailable = str(err)

@@ -25,6 +25,7 @@ Definitions (units in brackets):
 * ``travel_time`` [s]: episode duration; ``arrived`` (0/1): reached the terminal;
 * ``stop_error`` [m]: mean |distance to the stop line| when the bus first comes to rest within
   5 m of a stop line it must stop at (red or amber light, bus stop, terminal; NaN if none);
+* ``red_light_violations``: red stop lines crossed;
 * ``region_v_time`` [s]: time with a pedestrian (the next or the one after) in region V of
   Fig. 8 (too close to stop, too early to have passed; ``controllers.defensive.step_in_region``);
 * ``shield_interventions``: steps where a shield changed the policy's action;
@@ -60,7 +61,7 @@ EPISODE_METRICS: tuple[str, ...] = (
     "collision", "avoidable_collision", "impact_speed", "comfort_excess_time",
     "comfort_excess_area", "safety_excess_time", "safety_excess_area", "passenger_steps",
     "passenger_falls", "jerk_rms", "jerk_peak", "stop_jolt", "speed_ratio", "travel_time",
-    "arrived", "stop_error", "region_v_time", "shield_interventions",
+    "arrived", "stop_error", "red_light_violations", "region_v_time", "shield_interventions",
 )
 
 
@@ -89,6 +90,7 @@ class EpisodeMetrics:
     travel_time: float
     arrived: float
     stop_error: float
+    red_light_violations: float
     region_v_time: float
     shield_interventions: float
     decision_ms: list[float] = field(default_factory=list, repr=False)
@@ -143,6 +145,7 @@ class EpisodeRecorder:
         self.sums = dict.fromkeys(("comfort_excess_time", "comfort_excess_area",
                                    "safety_excess_time", "safety_excess_area",
                                    "passenger_steps", "passenger_falls", "shield_interventions",
+                                   "red_light_violations",
                                    "region_v_time", "jerk_sq"), 0.0)
         self.jerk_peak = 0.0
         self.stop_jolt = 0.0
@@ -228,6 +231,7 @@ class EpisodeRecorder:
                     "safety_excess_area", "passenger_steps", "passenger_falls"):
             s[key] += float(info.get(key, 0.0))
         s["shield_interventions"] += float(bool(info.get("shield_active", False)))
+        s["red_light_violations"] += float(bool(info.get("red_light_violation", False)))
         jerk = float(info.get("jerk", 0.0))
         s["jerk_sq"] += jerk * jerk
         self.jerk_peak = max(self.jerk_peak, abs(jerk))
@@ -274,6 +278,7 @@ class EpisodeRecorder:
             stop_jolt=self.stop_jolt, speed_ratio=ratio, travel_time=self.time,
             arrived=float(self.arrived),
             stop_error=float(np.mean(self.stop_errors)) if self.stop_errors else math.nan,
+            red_light_violations=s["red_light_violations"],
             region_v_time=s["region_v_time"],
             shield_interventions=s["shield_interventions"],
             decision_ms=self.decisions,

@@ -132,7 +132,7 @@ def run_mpc(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def run_traffic(args: argparse.Namespace) -> dict[str, Any]:
-    """BusTraffic-v0 steps/s next to highway-env's highway-fast-v0 (:mod:`evaluation.perf_traffic`)."""
+    """BusTraffic-v0 steps/s next to highway-fast-v0 (:mod:`evaluation.perf_traffic`)."""
     from evaluation.perf_traffic import run_traffic_benchmark
 
     result = run_traffic_benchmark(args.steps, args.highway_steps, args.seed, args.repeats)

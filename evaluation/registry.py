@@ -9,8 +9,8 @@ the benchmark skips it and says so.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 
@@ -27,19 +27,22 @@ class ControllerSpec:
         description: one line.
         build: env -> (env to run, policy with ``predict``).
         quick: part of ``lexbus bench --quick``.
+        env_config: env config entries this row overrides in every suite (e.g. the paper's
+            actuator for the compensation rows).
     """
 
     name: str
     description: str
     build: Callable[[Any], tuple[Any, Any]]
     quick: bool = True
+    env_config: Mapping[str, Any] = field(default_factory=dict)
 
 
-def _lexmpc(policy: str) -> Callable[[Any], tuple[Any, Any]]:
+def _lexmpc(policy: str, speed_levels: str = "boundary") -> Callable[[Any], tuple[Any, Any]]:
     def build(env: Any) -> tuple[Any, Any]:
         from controllers.mpc import LexMPC
 
-        return env, LexMPC(policy, env=env)
+        return env, LexMPC(policy, env=env, speed_levels=speed_levels)
 
     return build
 
@@ -75,14 +78,17 @@ def _random_shield(env: Any) -> tuple[Any, Any]:
     return MPCShield(env), RandomPolicy()
 
 
-def _compensated(env: Any) -> tuple[Any, Any]:
-    import inspect
+def _strict_with(compensation: str | None) -> Callable[[Any], tuple[Any, Any]]:
+    def build(env: Any) -> tuple[Any, Any]:
+        from controllers.mpc import LexMPC
 
-    from controllers.mpc import LexMPC
+        return env, LexMPC("strict", env=env, compensation=compensation)
 
-    if "compensation" not in inspect.signature(LexMPC.__init__).parameters:
-        raise ControllerUnavailable("LexMPC has no actuator compensation option")
-    return env, LexMPC("strict", env=env, compensation="auto")
+    return build
+
+
+#: The real bus of Sec. VI: 0.2 s delay, 0.42 m/s^2 extra deceleration.
+PAPER_ACTUATOR = {"actuator": "paper"}
 
 
 def _pretrained(name: str, shielded: bool) -> Callable[[Any], tuple[Any, Any]]:
@@ -108,6 +114,9 @@ def _pretrained(name: str, shielded: bool) -> Callable[[Any], tuple[Any, Any]]:
 CONTROLLERS: dict[str, ControllerSpec] = {spec.name: spec for spec in (
     ControllerSpec("lexmpc-strict", "LexMPC, strict passenger-safety limit, LexP (10)",
                    _lexmpc("strict")),
+    ControllerSpec("lexmpc-strict-settling",
+                   "LexMPC (10) with settling speed levels (no acceleration ringing)",
+                   _lexmpc("strict", "settling")),
     ControllerSpec("lexmpc-at-all-cost", "LexMPC, avoid collisions at all cost, LexP (8)",
                    _lexmpc("at_all_cost")),
     ControllerSpec("lexmpc-by-kind", "LexMPC, (8) for people, (10) for objects (Sec. IV)",
@@ -129,9 +138,12 @@ CONTROLLERS: dict[str, ControllerSpec] = {spec.name: spec for spec in (
                    _pretrained("imitation", False)),
     ControllerSpec("imitation+shield", "the imitation policy in the shield",
                    _pretrained("imitation", True)),
+    ControllerSpec("lexmpc-uncompensated",
+                   "LexMPC strict on the paper's actuator (0.2 s, 0.42 m/s^2), no compensation",
+                   _strict_with(None), env_config=PAPER_ACTUATOR),
     ControllerSpec("lexmpc-compensated",
-                   "LexMPC strict with actuator delay/offset pre-compensation (Sec. VI)",
-                   _compensated),
+                   "LexMPC strict on the paper's actuator with delay/offset pre-compensation",
+                   _strict_with("auto"), env_config=PAPER_ACTUATOR),
 )}
 
 

@@ -96,13 +96,16 @@ class Suite:
         """The first ``count`` episodes of ``split``."""
         return [self.episode(i, split) for i in range(count)]
 
-    def make_env(self, **kwargs: Any) -> Any:
-        """A fresh env of this suite (``gym.make(env_id, config=config)``)."""
+    def make_env(self, overrides: Mapping[str, Any] | None = None, **kwargs: Any) -> Any:
+        """A fresh env of this suite (``gym.make(env_id, config=config)``), with the top-level
+        config entries of ``overrides`` replacing the suite's."""
         import gymnasium as gym
 
         import bus_env  # noqa: F401  (registers the envs)
 
-        return gym.make(self.env_id, config=copy.deepcopy(dict(self.config)), **kwargs)
+        config = copy.deepcopy(dict(self.config))
+        config.update(copy.deepcopy(dict(overrides or {})))
+        return gym.make(self.env_id, config=config, **kwargs)
 
     def reset_options(self, episode: Episode) -> dict[str, Any] | None:
         """``options`` for ``env.reset`` replaying ``episode``."""

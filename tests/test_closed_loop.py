@@ -66,3 +66,20 @@ def test_random_episodes_never_lose_feasibility_without_a_sudden_obstacle(seed: 
     run = _drive(None, "strict", seed=seed, duration=60.0, config=config)
     assert set(run["status"]) <= {"optimal"}, set(run["status"])
     assert not run["collision"]
+
+
+def test_bus_at_rest_at_a_bus_stop_completes_its_dwell() -> None:
+    """Round-off jerk (~1e-10 m/s^3) of a standing plan is sent as 0: the bus stays at rest and
+    the dwell completes (seed 1_000_001: a bus stop at 373 m; before, the bus crept at 1e-11 m/s
+    and never served it)."""
+    env = gym.make("bus_env:BusDecel-v0", config={"passengers": None})
+    mpc = LexMPC("strict", env=env)
+    obs, info = env.reset(seed=1_000_001)
+    served = False
+    while info.get("time", 0.0) < 70.0:
+        action, _ = mpc.predict(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        served = served or info["stop_served"]
+        if terminated or truncated:
+            break
+    assert served

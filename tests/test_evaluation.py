@@ -159,7 +159,8 @@ SMALL = ("lexmpc-strict", "idm", "random+shield")
 def test_every_listed_controller_has_a_spec_and_unknown_names_are_errors() -> None:
     for name in ("lexmpc-strict", "lexmpc-at-all-cost", "lexmpc-by-kind", "weighted-mpc",
                  "defensive-mpc", "idm", "ttc-brake", "random+shield", "sac", "sac+shield",
-                 "ppo+shield", "imitation", "imitation+shield", "lexmpc-compensated"):
+                 "ppo+shield", "imitation", "imitation+shield", "lexmpc-compensated",
+                 "lexmpc-uncompensated"):
         assert name in controller_names()
         assert get_controller(name).name == name
     with pytest.raises(ValueError, match="valid"):
