@@ -19,7 +19,16 @@ Method (Nocedal & Wright, *Numerical Optimization*, Alg. 16.3, null-space varian
 working set W of active bounds with linearly independent rows; step to the minimiser of the
 objective on {C_W p = 0} (a least-squares solve in the null space, well defined for singular H
 because every gradient here lies in range(H)); if the step is blocked, add the blocking bound;
-if the step is zero, drop the bound whose multiplier has the wrong sign, or stop.
+if the step is zero, drop the bound whose multiplier has the wrong sign, or stop. The ratio test
+runs on the finite bounds as one-sided rows G x <= h with their slack h - G x updated by each
+step (``_one_sided``, its structure cached per pattern of finite bounds), and it ignores rows
+whose |C_i p| is within round-off of a row in the span of W (1e-12 |C|_max n |p|): such a row
+blocking at a zero step would enter W dependent on it and make the method cycle.
+
+Two specialisations for one-row equality tasks (rank-one Hessian 2 c c^T, the speed levels of
+the paper's LexPs), where each step has a closed form: :func:`solve_rank_one` (one task) and
+:func:`solve_rank_one_chain` (a lexicographic run of them as one active set, its working set
+and factorisation carried from task to task).
 """
 
 from __future__ import annotations
@@ -55,6 +64,29 @@ def _qr_complete(AT: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     full[:, :k] = qr
     q, _, _ = lapack.dorgqr(full, tau)
     return q, qr[:k, :k]
+
+
+def _qr_append(Q: np.ndarray, R: np.ndarray, k: int, a: np.ndarray) -> None:
+    """Update A^T = Q [R; 0] (Q n x n, R[:k, :k]) in place for a new last row a of A.
+
+    One Householder reflection H of the trailing part t = (Q^T a)[k:] onto alpha e_1
+    (alpha = -sign(t_0) |t|, no cancellation): Q[:, k:] <- Q[:, k:] H, and R gains the column
+    ((Q^T a)[:k], alpha). The row must be independent of the others (|t| > 0), as every row a
+    blocking step adds is (it has a nonzero component along the step, which lies in the null
+    space of the others).
+    """
+    w = Q.T @ a
+    t = w[k:]
+    sigma = math.sqrt(float(t @ t))
+    alpha = -sigma if t[0] >= 0.0 else sigma
+    v = t.copy()
+    v[0] -= alpha
+    vv = float(v @ v)
+    if vv > 0.0:
+        Q2 = Q[:, k:]
+        Q2 -= np.outer(Q2 @ v, v * (2.0 / vv))
+    R[:k, k] = w[:k]
+    R[k, k] = alpha
 
 
 def _psd_solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -186,15 +218,18 @@ def solve_active_set(
     ratio = np.empty(len(orig))
     row_scale = 1e-12 * float(np.abs(C).max(initial=0.0)) * n
     mu_scale = 1e-10
-    q = r = None
+    q = None
+    R = np.zeros((n, n))  # R[:k, :k] of C_W^T = Q [R; 0] (upper triangle; below it: unused)
     factored = False
     for it in range(max_iter):
         k = len(W)
         grad = H @ x + g
         if k:
             if not factored:
-                q, r = _qr_complete(C[[i for i, _ in W]].T)
+                q, r0 = _qr_complete(C[[i for i, _ in W]].T)
+                R[:k, :k] = r0
                 factored = True
+            r = R[:k, :k]
             Z = q[:, k:]
             if Z.shape[1]:
                 p = Z @ _psd_solve(Z.T @ H @ Z, -(Z.T @ grad))
@@ -238,7 +273,10 @@ def solve_active_set(
             i_in = orig[g_block]
             W.append((i_in, 1 if g_block < nu else -1))
             excluded.extend(where_g[i_in])
-            factored = False
+            if factored and k < n:
+                _qr_append(q, R, k, C[i_in])  # Householder update instead of a new QR
+            else:
+                factored = False
     return ActiveSetResult(x, W, max_iter, False)
 
 
@@ -601,196 +639,3 @@ def _qr_of(A: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     q, _, _ = lapack.dorgqr(qr, tau)
     return q, qr
 
-
-@dataclass
-class LeastViolationResult:
-    """Result of :func:`solve_least_violation`: point, working set of constraint rows
-    (index, side), iterations and whether the KKT conditions were met."""
-
-    y: np.ndarray
-    working_set: list[tuple[int, int]]
-    iterations: int
-    converged: bool
-
-
-def _first_zero_of_slope(
-    u: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, a_block: float
-) -> tuple[float, bool]:
-    """Exact line search of phi(a) = sum_i viol_i(u + a d)^2 on [0, a_block].
-
-    viol_i is the distance of u_i + a d_i from [lo_i, hi_i], so phi is convex, piecewise
-    quadratic and C^1 with breakpoints where a row reaches a bound; its slope
-    phi'(a) = 2 sum_i g_i(a) d_i, g_i = max(u_i + a d_i - hi_i, 0) - max(lo_i - u_i - a d_i, 0),
-    is piecewise linear and nondecreasing. Returns (a*, blocked): the first zero of phi' (by
-    linear interpolation on its piece, exact) or a_block if phi' < 0 up to there.
-    """
-    with np.errstate(divide="ignore", invalid="ignore"):
-        brk = np.concatenate([(hi - u) / d, (lo - u) / d])
-    brk = brk[(brk > 0.0) & (brk < a_block)]
-    pts = np.sort(brk)
-    if np.isfinite(a_block):
-        pts = np.append(pts, a_block)
-    pts = np.concatenate([[0.0], pts])
-    U = u[:, None] + d[:, None] * pts[None, :]
-    slope = d @ (np.maximum(U - hi[:, None], 0.0) - np.maximum(lo[:, None] - U, 0.0))
-    up = np.flatnonzero(slope >= 0.0)
-    if up.size:
-        j = int(up[0])
-        if j == 0:
-            return 0.0, False
-        a0, a1, s0, s1 = pts[j - 1], pts[j], slope[j - 1], slope[j]
-        return float(a0 - s0 * (a1 - a0) / (s1 - s0)), False
-    if np.isfinite(a_block):
-        return float(a_block), True
-    # Beyond the last breakpoint phi' is linear with slope 2 sum of d_i^2 over the rows
-    # violated there (positive, since phi >= 0 cannot decrease forever).
-    a_last = pts[-1]
-    u_last = u + a_last * d
-    active = ((u_last > hi) & (d > 0.0)) | ((u_last < lo) & (d < 0.0))
-    curv = float(d[active] @ d[active])
-    if curv <= 0.0:
-        return float(a_last), False
-    return float(a_last - slope[-1] / curv), False
-
-
-def solve_least_violation(
-    A: np.ndarray,
-    lower: np.ndarray,
-    upper: np.ndarray,
-    M: np.ndarray,
-    lo: np.ndarray,
-    hi: np.ndarray,
-    working_set: list[tuple[int, int]] | None = None,
-    max_iter: int = 100,
-    tol: float = 1e-10,
-    cache: dict | None = None,
-) -> LeastViolationResult:
-    """Minimise the squared violation of lo <= M y <= hi subject to lower <= A y <= upper.
-
-    An inequality level of a lexicographic hierarchy (the paper's collision and comfort
-    levels, sum w^2 and sum s^2) without its slack variables: phi(y) = sum_i viol_i(M y)^2 is
-    convex, piecewise quadratic and continuously differentiable, so it is minimised by a
-    primal active-set method over the constraint rows A only, from the feasible y = 0:
-
-    * on the face {A_W p = 0} of the working set, the step p minimises the least-squares
-      objective of the rows violated at y (LAPACK ``dgelsy``, minimum norm, so directions the
-      objective does not see give no step);
-    * along p the step length is the exact minimiser of phi (:func:`_first_zero_of_slope`):
-      rows that become satisfied or violated on the way only change phi's piece, not the
-      working set -- the events that cost the slack formulation one iteration each (a slack
-      reaching 0, a row reaching its bound) cost nothing here;
-    * a constraint row that blocks the step joins W; at a stationary point the multipliers
-      (R mu = -Q1^T grad) decide which row leaves, as in :func:`solve_active_set`.
-
-    The optimum has the same (unique) violation vector as the slack formulation
-    min |s|^2, lo - s <= M y <= hi + s, s >= 0. Rows of M with two infinite bounds never
-    count.
-
-    Args:
-        A, lower, upper: constraint rows and bounds; y = 0 must satisfy them.
-        M, lo, hi: the rows whose violation is minimised and their bounds.
-        working_set: constraint rows to try first (kept only if active at y = 0).
-        max_iter: bound on iterations (steps and working-set changes).
-        tol: feasibility tolerance, as in :func:`solve_active_set`.
-        cache: as in :func:`solve_active_set` (for A).
-    """
-    n = A.shape[1]
-    m = A.shape[0]
-    y = np.zeros(n)
-    candidates: list[tuple[int, int]] = [(int(i), 0) for i in np.flatnonzero(lower == upper)]
-    if working_set:
-        seen = {i for i, _ in candidates}
-        lo_l, up_l = lower.tolist(), upper.tolist()
-        for i, side in working_set:
-            if side and i < m and i not in seen:
-                bound = up_l[i] if side > 0 else lo_l[i]
-                if abs(bound) <= 1e-3 * tol * (1.0 + abs(bound)):
-                    candidates.append((i, side))
-                    seen.add(i)
-    rows, _, _ = _factor_independent(A, candidates) if m else ([], None, None)
-    G, slack, orig, nu, where_g = _one_sided(A, lower, upper, cache)
-    excluded = [g for i, _ in rows for g in where_g.get(i, ())]
-    ratio = np.empty(len(orig))
-    row_scale = 1e-12 * float(np.abs(A).max(initial=0.0)) * n
-    Abuf = np.empty((n, n))
-    k = len(rows)
-    if k:
-        Abuf[:k] = A[[i for i, _ in rows]]
-    q = r = None
-    factored = False
-    u = np.zeros(M.shape[0])  # M y
-    lwork: dict[tuple[int, int], int] = {} if cache is None else cache.setdefault("lwork", {})
-    for it in range(max_iter):
-        above, below = u > hi, u < lo
-        viol_rows = above | below
-        if not viol_rows.any():
-            return LeastViolationResult(y, rows, it, True)  # no violation: optimal
-        resid = np.where(above, u - hi, 0.0) + np.where(below, u - lo, 0.0)
-        MV = M[viol_rows]
-        rV = resid[viol_rows]
-        if k and not factored:
-            q, r = _qr_complete(Abuf[:k].T)
-            factored = True
-        if k == n:
-            p = np.zeros(n)
-        else:
-            Z = q[:, k:] if k else None
-            B = MV @ Z if k else MV
-            shape = B.shape
-            lw = lwork.get(shape)
-            if lw is None:
-                lw = int(lapack.dgelsy_lwork(shape[0], shape[1], 1, 1e-12)[0])
-                lwork[shape] = lw
-            rhs = np.zeros(max(shape))
-            rhs[: shape[0]] = -rV
-            sol = lapack.dgelsy(B, rhs, np.zeros(shape[1], dtype=np.int32), 1e-12, lw)[0]
-            qv = sol[: shape[1]]
-            p = Z @ qv if k else qv
-        p_max = float(np.abs(p).max(initial=0.0))
-        if p_max <= 1e-12 * (1.0 + float(np.abs(y).max(initial=0.0))):
-            if not k:
-                return LeastViolationResult(y, rows, it, True)
-            grad = 2.0 * (rV @ MV)
-            mu = lapack.dtrtrs(r, -(q[:, :k].T @ grad), lower=0)[0].tolist()
-            worst, worst_val = -1, -1e-10 * (1.0 + float(np.abs(grad).max(initial=0.0)))
-            for j, (_, side) in enumerate(rows):
-                if side and side * mu[j] < worst_val:
-                    worst, worst_val = j, side * mu[j]
-            if worst < 0:
-                return LeastViolationResult(y, rows, it, True)
-            for gi in where_g.get(rows[worst][0], ()):
-                excluded.remove(gi)
-            del rows[worst]
-            Abuf[worst : k - 1] = Abuf[worst + 1 : k]
-            k -= 1
-            factored = False
-            continue
-        # Ratio test on the constraint rows, then the exact line search of phi up to there.
-        Gp = G @ p
-        if excluded:
-            Gp[excluded] = 0.0
-        g_block = -1
-        a_block = np.inf
-        if ratio.size:
-            ratio.fill(np.inf)
-            np.divide(slack, Gp, out=ratio, where=Gp > row_scale * p_max)
-            g_block = int(ratio.argmin())
-            a_block = max(float(ratio[g_block]), 0.0)
-            if not np.isfinite(a_block):
-                g_block = -1
-        d = M @ p
-        alpha, blocked = _first_zero_of_slope(u, d, lo, hi, a_block)
-        if alpha > 0.0:
-            y += alpha * p
-            slack -= alpha * Gp
-            u = M @ y
-        if blocked and g_block >= 0:
-            i_in = orig[g_block]
-            Abuf[k] = A[i_in]
-            rows.append((i_in, 1 if g_block < nu else -1))
-            excluded.extend(where_g[i_in])
-            k += 1
-            factored = False
-        elif alpha <= 0.0:
-            return LeastViolationResult(y, rows, it, False)  # no progress: let the caller
-    return LeastViolationResult(y, rows, max_iter, False)

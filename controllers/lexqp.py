@@ -44,6 +44,25 @@ remaining freedom, or (equality tasks) when the minimum-norm unconstrained corre
 feasible. Every QP result is checked here (feasibility of the fixed bands, no degradation of its
 own objective) and rejected if it fails, keeping the previous, feasible point
 (``status == "inaccurate"``).
+
+Three things make the paper's hierarchies fast (``python -m evaluation.perf mpc``):
+
+* **Runs of one-row equality tasks** (the N speed levels) are one active set,
+  :func:`controllers.active_set.solve_rank_one_chain`: each task's QP has rank-one curvature,
+  so its step is closed-form, and the working set and its factorisation carry over from task
+  to task (a solved task's row joins the working set for good, swapping out a constraint row
+  that pinned it), instead of one QP per level in its own null space. The run's result is
+  checked as a whole (finite, fixed bands met, no task worse than when it started); if it
+  fails, the tasks are solved one by one (single rank-one QPs, ``LexSettings(rank_one=False)``
+  for the general QP). DESIGN.md's "level k only chooses a_k, clipped to the interval that
+  admits a completion" is what this computes, without solving that interval's two LPs.
+* **Slack levels start with every slack pinned** (its row at its bound or s_i >= 0), so the
+  first step is already the least-squares step of the violated rows.
+* **Candidate starts**: ``initial_guess`` may hold several rows; the solver starts from the
+  lexicographically least violating of them and its default point (:meth:`LexQP._best_start`),
+  so a candidate without violation lets the hard set and the slack levels be skipped without
+  any QP (LexMPC passes stopping profiles, :mod:`controllers.warm_start`). Each level's optimal
+  value is unique and fixed before the next, so the start changes the path, not the result.
 """
 
 from __future__ import annotations
@@ -56,12 +75,7 @@ from typing import Literal
 import numpy as np
 import proxsuite
 
-from controllers.active_set import (
-    solve_active_set,
-    solve_least_violation,
-    solve_rank_one,
-    solve_rank_one_chain,
-)
+from controllers.active_set import solve_active_set, solve_rank_one, solve_rank_one_chain
 
 _PQP = proxsuite.proxqp
 _INF = np.inf
@@ -110,9 +124,6 @@ class LexSettings:
         rank_one: solve one-row equality tasks (the speed levels of the paper's LexPs) with
             the closed-form rank-one active set :func:`controllers.active_set.solve_rank_one`
             (active-set backend only); False uses the general QP path for them as well.
-        implicit_slacks: solve inequality levels without slack variables
-            (:func:`controllers.active_set.solve_least_violation`, active-set backend only),
-            with the slack QP as the fallback; False: the slack QP only.
     """
 
     backend: Literal["active_set", "proxsuite"] = "active_set"
@@ -123,7 +134,6 @@ class LexSettings:
     skip_tol: float = 1e-12
     rank_tol: float = 1e-10
     rank_one: bool = True
-    implicit_slacks: bool = True
 
 
 @dataclass
@@ -298,18 +308,6 @@ def _is_rank_one(level: Level) -> bool:
 
 
 @dataclass
-class _ImplicitLevel:
-    """An inequality level for :func:`controllers.active_set.solve_least_violation`: its
-    fixed rows A and own rows M in the level's free coordinates, and its warm start."""
-
-    A: np.ndarray
-    M: np.ndarray
-    max_iter: int
-    working_set: list[tuple[int, int]] = field(default_factory=list)
-    cache: dict = field(default_factory=dict)
-
-
-@dataclass
 class _Chain:
     """A run of one-row equality tasks (levels start..stop-1), solved as one active set.
 
@@ -404,7 +402,7 @@ class LexQP:
         if self.settings.backend not in ("active_set", "proxsuite"):
             raise ValueError(f"unknown backend {self.settings.backend!r}")
         self._qps: dict[int, _LevelQP | _ActiveSetLevelQP] = {}
-        self._implicit: dict[int, _ImplicitLevel] = {}
+        self._lead_rows: tuple[np.ndarray, np.ndarray, int] | None = None  # _best_start's
         # Runs of one-row equality tasks, solved as one chain (solve_rank_one_chain).
         self._chains: dict[int, _Chain] = {}
         if self.settings.backend == "active_set" and self.settings.rank_one:
@@ -722,23 +720,31 @@ class LexQP:
         """
         Zh = self._Z_hard
         cands = np.vstack([z, z + ((guesses - z) @ Zh) @ Zh.T])
-        scores = []
-        blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        if self.C.shape[0]:
-            blocks.append((self.C, lo_h, hi_h))
-        for level, data in zip(self.levels, level_data, strict=True):
-            if level.kind != "inequality":
-                break
-            blocks.append((level.matrix, data[0], data[1]))
-        for M, lo, hi in blocks:
-            V = cands @ M.T
-            viol = np.maximum(np.maximum(lo - V, V - hi), 0.0)
-            sq = np.einsum("ij,ij->i", viol, viol)
-            sq[viol.max(axis=1, initial=0.0) <= self.settings.skip_tol] = 0.0
-            scores.append(sq)
-        if not scores:
+        if self._lead_rows is None:
+            # The hard rows and the inequality levels before the first equality task, stacked
+            # once: one product and one violation for all of them and all candidates.
+            mats, n_levels = [self.C], 0
+            for level in self.levels:
+                if level.kind != "inequality":
+                    break
+                mats.append(level.matrix)
+                n_levels += 1
+            sizes = np.array([mat.shape[0] for mat in mats])
+            starts = (np.cumsum(sizes) - sizes)[sizes > 0]  # blocks without rows score 0
+            self._lead_rows = (np.vstack(mats), starts.astype(np.intp), n_levels)
+        rows, starts, n_levels = self._lead_rows
+        if not starts.size:
             return z
-        best = int(np.lexsort(tuple(reversed(scores)))[0])
+        lo_parts, hi_parts = [lo_h], [hi_h]
+        for data in level_data[:n_levels]:
+            lo_parts.append(data[0])
+            hi_parts.append(data[1])
+        V = cands @ rows.T
+        viol = np.maximum(np.maximum(np.concatenate(lo_parts) - V, V - np.concatenate(hi_parts)),
+                          0.0)
+        sq = np.add.reduceat(viol * viol, starts, axis=1)
+        sq[np.maximum.reduceat(viol, starts, axis=1) <= self.settings.skip_tol] = 0.0
+        best = int(np.lexsort(sq.T[::-1])[0])
         return cands[best]
 
     def _solve_chain(
@@ -824,26 +830,6 @@ class LexQP:
         Rz = fixed @ z
         Mz = M @ z
         viol0 = _violation(Mz, lo, hi)
-        if st.backend == "active_set" and st.implicit_slacks:
-            # Without slack variables (solve_least_violation); the slack QP below only if its
-            # result is not accepted.
-            lv = self._implicit.get(id(qp))
-            if lv is None:
-                lv = self._implicit[id(qp)] = _ImplicitLevel(fixed @ Z, M @ Z, max(
-                    st.max_iter, 4 * (d + fixed.shape[0] + m)))
-            res = solve_least_violation(lv.A, flo - Rz, fhi - Rz, lv.M, lo - Mz, hi - Mz,
-                                        lv.working_set, max_iter=lv.max_iter, cache=lv.cache)
-            if res.converged:
-                z_new = z + Z @ res.y
-                viol_new = _violation(M @ z_new, lo, hi)
-                if (
-                    np.all(np.isfinite(z_new))
-                    and np.max(_violation(fixed @ z_new, flo, fhi), initial=0.0) <= st.accept_tol
-                    and viol_new @ viol_new <= viol0 @ viol0 + 1e-12
-                ):
-                    lv.working_set = res.working_set
-                    return z_new, viol_new, res.iterations, True, True
-            lv.working_set = []
         lower = np.concatenate([flo - Rz, np.full(m, -_INF), lo - Mz, np.zeros(m)])
         upper = np.concatenate([fhi - Rz, hi - Mz, np.full(m, _INF), np.full(m, _INF)])
         x0 = np.concatenate([np.zeros(d), viol0])

@@ -9,14 +9,20 @@ level needs no QP at all (:class:`controllers.lexqp.LexQP` skips a level that is
 satisfied). A bus that starts braking now and stops as soon as it can is the point most
 likely to have none: its positions are (near) the smallest any plan can reach.
 
-:func:`stop_profiles` builds such plans for given decelerations (the comfort limit a_c, then the
-policy's hard limit): a_k = -b from the first boundary on, and at the first boundary j where it
-is possible the exact stop "a_j = a_stop, a_{j+1} = 0" with v_{j+1} = 0 (eqs. (15): with
-a_{j+1} = 0, v_{j+1} = v_j + h_j a_j / 2 = 0 and v_j = v_{j-1} + h_{j-1} (a_{j-1} + a_j) / 2 give
-a_j = -(2 v_{j-1} + h_{j-1} a_{j-1}) / (h_{j-1} + h_j)), then a = 0 (standing still). The
-solver receives them as extra candidates beside its default start and picks the one that is
-lexicographically least violating (hard constraints first, then the slack levels in order),
-so a candidate that does not fit (a hard bound, a jerk limit) is simply not chosen. The plan
+:func:`stop_profile` builds such a plan for a deceleration b: a_k = -b from the first boundary
+on, and at the first boundary j where it is possible the exact stop "a_j = a_stop, a_{j+1} = 0"
+with v_{j+1} = 0 (eqs. (15): with a_{j+1} = 0, v_{j+1} = v_j + h_j a_j / 2 = 0 and
+v_j = v_{j-1} + h_{j-1} (a_{j-1} + a_j) / 2 give a_j = -(2 v_{j-1} + h_{j-1} a_{j-1}) /
+(h_{j-1} + h_j)), then a = 0 (standing still). :func:`stop_profiles` returns the gentlest of 9
+decelerations from the comfort limit a_c to the policy's hard limit that avoids the obstacle
+(no collision and, at a_c, no comfort violation either: both slack levels are skipped), or the
+hardest one if none does (the start nearest to the comfort level's optimum among them).
+
+Measured over 400 random states of ``python -m evaluation.perf mpc``: slack-level QPs in
+(10) from 276 to 90, their active-set iterations from 6,400 to 1,600. The solver receives the
+profile as an extra candidate beside its default start and picks the lexicographically least
+violating one (hard constraints first, then the slack levels in order), so a candidate that
+does not fit (a hard bound, a jerk limit, a curve speed limit) is simply not chosen. The plan
 does not depend on the starting point: every level's optimal value is unique and fixed
 before the next one, and the speed levels leave a unique point.
 """

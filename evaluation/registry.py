@@ -91,7 +91,8 @@ def _strict_with(compensation: str | None) -> Callable[[Any], tuple[Any, Any]]:
 PAPER_ACTUATOR = {"actuator": "paper"}
 
 
-def _pretrained(name: str, shielded: bool) -> Callable[[Any], tuple[Any, Any]]:
+def _pretrained(name: str) -> Callable[[Any], tuple[Any, Any]]:
+    """A shipped agent (``training.load_pretrained``) in the shield it was trained with."""
     def build(env: Any) -> tuple[Any, Any]:
         try:
             from training import load_pretrained
@@ -101,12 +102,7 @@ def _pretrained(name: str, shielded: bool) -> Callable[[Any], tuple[Any, Any]]:
             agent = load_pretrained(name)
         except (FileNotFoundError, KeyError, ValueError) as err:
             raise ControllerUnavailable(f"pretrained agent {name!r}: {err}") from err
-        if shielded:
-            from controllers.shield import MPCShield
-
-            mode = getattr(agent, "shield_mode", None) or "project"
-            env = MPCShield(env, mode=mode)
-        return env, agent
+        return agent.wrap(env), agent
 
     return build
 
@@ -129,18 +125,18 @@ CONTROLLERS: dict[str, ControllerSpec] = {spec.name: spec for spec in (
                    _ttc),
     ControllerSpec("random+shield", "uniform random jerk inside the MPC shield",
                    _random_shield),
-    ControllerSpec("sac", "SAC (pretrained), no shield", _pretrained("sac", False)),
+    ControllerSpec("sac", "SAC (pretrained), no shield", _pretrained("sac")),
     ControllerSpec("sac+shield", "SAC (pretrained, trained with the shield) in the shield",
-                   _pretrained("sac-shield", True)),
+                   _pretrained("sac-shield")),
     ControllerSpec("ppo+shield", "PPO (pretrained, trained with the shield) in the shield",
-                   _pretrained("ppo-shield", True)),
+                   _pretrained("ppo-shield")),
     ControllerSpec("imitation", "torch MLP imitating LexMPC strict (pretrained)",
-                   _pretrained("imitation", False)),
+                   _pretrained("imitation")),
     ControllerSpec("imitation+shield", "the imitation policy in the shield",
-                   _pretrained("imitation", True)),
+                   _pretrained("imitation-shield")),
     ControllerSpec("lexmpc-uncompensated",
                    "LexMPC strict on the paper's actuator (0.2 s, 0.42 m/s^2), no compensation",
-                   _strict_with(None), env_config=PAPER_ACTUATOR),
+                   _strict_with(None), quick=False, env_config=PAPER_ACTUATOR),
     ControllerSpec("lexmpc-compensated",
                    "LexMPC strict on the paper's actuator with delay/offset pre-compensation",
                    _strict_with("auto"), env_config=PAPER_ACTUATOR),

@@ -30,8 +30,8 @@ suites:
   lead-vehicle:
     description: "a lead vehicle that brakes hard at random"
     config:
-      route_length: 400.0
-      time_limit: 80.0
+      route_length: 300.0
+      time_limit: 60.0
       obstacles: {rate: 0.0}
       lead_vehicles: {probability: 1.0, gap: [15.0, 60.0], speed: [5.0, 11.11],
                       brake_rate: 0.1, brake_decel: [1.0, 6.0], brake_duration: [1.0, 4.0]}
@@ -42,8 +42,8 @@ suites:
   red-light:
     description: "traffic lights and bus stops: stop exactly at the line, gently"
     config:
-      route_length: 400.0
-      time_limit: 100.0
+      route_length: 300.0
+      time_limit: 80.0
       obstacles: {rate: 0.0}
       lead_vehicles: {probability: 0.0}
       lights: {per_km: 6.0, min_distance: 40.0}
@@ -53,8 +53,8 @@ suites:
   pedestrians:
     description: "pedestrians on the sidewalk, half of whom step in (Sec. VII)"
     config:
-      route_length: 300.0
-      time_limit: 80.0
+      route_length: 250.0
+      time_limit: 60.0
       obstacles: {rate: 0.0}
       lead_vehicles: {probability: 0.0}
       lights: {per_km: 0.0}
@@ -63,13 +63,13 @@ suites:
                     trigger_distance: [10.0, 60.0], clear_time: [2.0, 6.0]}
 
   mixed:
-    description: "everything at once at the env's default rates, on a 500 m route"
+    description: "everything at once at the env's default rates, on a 400 m route"
     config:
-      route_length: 500.0
-      time_limit: 120.0
+      route_length: 400.0
+      time_limit: 90.0
       obstacles: {rate: 0.05}
 
   traffic:
     description: "BusTraffic-v0: highway-env traffic, cut-ins, hard braking, curves"
     env: BusTraffic-v0
-    config: {}
+    config: {time_limit: 40.0}

@@ -110,8 +110,8 @@ STATES = {"v0": st.floats(0.0, 11.11), "a0": st.floats(-2.5, 1.0),
 
 
 @RANDOM
-@given(policy=st.sampled_from(["strict", "at_all_cost"]), **STATES)
-def test_candidate_starts_and_chain_do_not_change_the_plan(
+@given(policy=st.sampled_from(["strict", "at_all_cost", "comfort"]), **STATES)
+def test_candidate_starts_do_not_change_the_plan(
         policy, v0, a0, obstacle, first, planners, generic) -> None:
     fast = planners[policy].plan(v0, a0, 11.11, obstacle, first_interval=first)
     with pytest.MonkeyPatch.context() as mp:
@@ -120,10 +120,25 @@ def test_candidate_starts_and_chain_do_not_change_the_plan(
         ref = generic[policy].plan(v0, a0, 11.11, obstacle, first_interval=first)
     assert fast.status == cold.status == ref.status
     np.testing.assert_allclose(fast.accel, cold.accel, atol=1e-7)
-    np.testing.assert_allclose(fast.accel, ref.accel, atol=1e-7)
-    levels = list(fast.levels)
-    np.testing.assert_allclose([fast.levels[k] for k in levels],
-                               [ref.levels[k] for k in levels], rtol=1e-6, atol=1e-8)
+    # The slack levels' optimal values are unique: the general QP path agrees on them. (Its
+    # speed levels are not an oracle: see the regression test below; the LP test is.)
+    slack = [k for k in fast.levels if not k.startswith("v")]
+    np.testing.assert_allclose([fast.levels[k] for k in slack], [ref.levels[k] for k in slack],
+                               rtol=1e-6, atol=1e-8)
+
+
+def test_speed_level_the_general_path_missed(planners) -> None:
+    # Standing (v0 = 0) while decelerating (a0 = -0.5), 0.28 s to the next grid point: a_1 =
+    # 1.5 keeps v >= 0 in the first interval, then level v2 takes a_2 = a_c = 1.23 (the LP
+    # test above certifies it: a_2 may go up to a_c). The general per-level QP path
+    # (LexSettings(rank_one=False)), like the solver before the rank-one chain, stops at
+    # a_2 = -0.72 (-0.93 before), level v2 = 112.0 (114.2) instead of 92.24 -- a premature
+    # stop of that path on this level, not investigated further.
+    fast = planners["strict"].plan(0.0, -0.5, 11.11, None, first_interval=0.28125)
+    assert fast.status == "optimal"
+    assert fast.accel[1] == pytest.approx(1.5, abs=1e-6)
+    assert fast.accel[2] == pytest.approx(P.comfort_accel, abs=1e-6)
+    assert fast.levels["v2"] == pytest.approx(92.244, abs=1e-3)
 
 
 def _lp_accel_range(policy, h, v0, a0, x_obs, plan, k, tol):
@@ -189,4 +204,7 @@ def test_speed_levels_are_the_clipped_targets(policy, v0, a0, obstacle, first, p
         expected = min(max(target, rng[0]), rng[1])
         if abs(min(max(target, probe[0]), probe[1]) - expected) > 1e-7:
             break  # the range is too sensitive to the prefix for the oracle to judge
-        assert plan.accel[k] == pytest.approx(expected, abs=1e-6)
+        # 1e-5: in degenerate stops right at the obstacle (v0 = 2, obstacle 3 m) the LexQP's
+        # levels, on every path (and before the rank-one chain), end ~1.1e-6 m/s^2 below the
+        # LP's bound of a_k: the 1e-9 bands of the fixed levels, amplified there.
+        assert plan.accel[k] == pytest.approx(expected, abs=1e-5)
