@@ -59,7 +59,11 @@ _DEFAULT_RENDER: dict[str, Any] = {
     "height": 240,
     "view_behind": 25.0,
     "view_ahead": 125.0,
+    "viewer": "highway-env",
 }
+
+#: ``config["render"]["viewer"]`` values: highway-env's ``EnvViewer`` or the pygame drawing.
+RENDER_VIEWERS = ("highway-env", "pygame")
 
 # Keys whose value is a dict validated by a dataclass (so no fixed default keys to merge over).
 _OPEN_KEYS = ("params", "passengers", "actuator")
@@ -243,7 +247,11 @@ class BusDecelEnv(gym.Env):
       disable the passenger simulation;
     - `obstacles`, `lead_vehicles`, `lights`, `pedestrians`, `bus_stops`: spawn models (see
       `bus_env.scenario`);
-    - `reward`: the weights above; `render`: width, height (px), view_behind, view_ahead (m).
+    - `reward`: the weights above; `render`: width [800], height [240] (px), view_behind [25],
+      view_ahead [125] (m), viewer ["highway-env"]: highway-env's `EnvViewer` drawing the world
+      on a one-lane highway-env road (`bus_env.render_highway`) or "pygame" (top-down drawing
+      with a speed / acceleration readout, `bus_env.render`); both give `rgb_array` images of
+      width x height and a `human` window.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
@@ -344,6 +352,9 @@ class BusDecelEnv(gym.Env):
                 raise ValueError(f"config['render.{key}'] must be an int >= 16, got {r[key]!r}")
         _number("render.view_behind", r["view_behind"], allow_zero=True)
         _number("render.view_ahead", r["view_ahead"])
+        if r["viewer"] not in RENDER_VIEWERS:
+            raise ValueError(f"config['render.viewer'] must be one of {', '.join(RENDER_VIEWERS)}, "
+                             f"got {r['viewer']!r}")
         pcfg = cfg["passengers"]
         self._passenger_config = None
         if pcfg is not None:
@@ -599,12 +610,14 @@ class BusDecelEnv(gym.Env):
         if self.scenario is None:
             raise RuntimeError("call reset() before render()")
         if self._renderer is None:
-            from bus_env.render import BusRenderer
-
             r = self.config["render"]
-            self._renderer = BusRenderer(r["width"], r["height"], r["view_behind"],
-                                         r["view_ahead"], human=self.render_mode == "human",
-                                         fps=self.metadata["render_fps"])
+            if r["viewer"] == "pygame":
+                from bus_env.render import BusRenderer as Renderer
+            else:
+                from bus_env.render_highway import HighwayRenderer as Renderer
+            self._renderer = Renderer(r["width"], r["height"], r["view_behind"],
+                                      r["view_ahead"], human=self.render_mode == "human",
+                                      fps=self.metadata["render_fps"])
         return self._renderer.draw(self)
 
     def close(self) -> None:

@@ -1,9 +1,10 @@
 """Record one episode to MP4: ``python -m evaluation.video`` (``lexbus video``).
 
 The env renders offscreen (``render_mode="rgb_array"``, ``SDL_VIDEODRIVER=dummy`` unless set):
-``BusTraffic-v0`` through highway-env's ``EnvViewer``, ``BusDecel-v0`` through its own pygame
-renderer; gymnasium's ``RecordVideo`` wrapper collects the frames and writes the MP4 (it needs
-moviepy: ``pip install "lexbus[video]"``). Frames play in real time (one per control period).
+both through highway-env's ``EnvViewer`` (``BusDecel-v0``: its pygame renderer with
+``config={"render": {"viewer": "pygame"}}``); gymnasium's ``RecordVideo`` wrapper collects the
+frames and writes the MP4 (it needs moviepy: ``pip install "lexbus[video]"``). Frames play in
+real time (one per control period).
 
 Example::
 
