@@ -45,7 +45,13 @@ signs, the same z and active set stay optimal for every larger scale, in particu
 paper's alpha = beta = 5e7, so z is the minimiser of (11) itself. A plan whose active set fails
 this test is returned with status ``"inaccurate"``. (For a degenerate active set whose KKT
 basis cannot be formed, the plan is verified for the rescaled QP and the margin above is
-relied on.)
+relied on.) For a plan found by the active-set polish (below) whose basis fails the derivative
+test (a degenerate vertex), the active-set method is restarted from the plan with the paper's
+alpha, beta: the scales at which a point is optimal form an interval (the KKT conditions are
+linear in the scale and the multipliers), so a plan it does not move is certified. The margin
+is not universal: at a few closed-loop states (e.g. v_0 = 2 m/s, 2 m from a stop line, first
+interval 0.5 s) the minimiser at alpha' = 1e5..1e6 differs from the one at alpha >= 1e7
+(0.32 m/s^2, Clarabel on (11) agrees); such plans are ``"inaccurate"``.
 
 proxsuite and the active-set warm start
 ---------------------------------------
@@ -53,8 +59,12 @@ One proxsuite ``dense.QP`` per interval grid (and env limits) is built once (all
 general rows, so that every multiplier can be warm-started); per call only g, b, l, u are
 updated. All of them are affine in theta = (v_0, a_0, v_des, x_obs,1..K, 1) (a missing obstacle
 is a bound no plan can reach), so they come from one precomputed matrix-vector product.
-proxsuite's augmented-Lagrangian iterations cost ~40-60 us each here and a cold solve takes
-30-100 of them (1-5 ms), far above the 0.2 ms target, so the warm start carries the active
+proxsuite's augmented-Lagrangian iterations cost ~40-60 us each here with the primal-dual
+factorisation (``DenseBackend.PrimalDualLDLT``; the automatic choice, the primal one, costs ~3x
+more on these problems) and a cold solve takes 30-100 of them (1-5 ms) on random states but
+10^3-10^4 (0.1-1.5 s, for eps_abs = 1e-8) on the states a closed loop visits most (at rest at
+a stop line, creeping to it: degenerate speed rows, multipliers ~2e5), far above the 0.2 ms
+target, so the warm start carries the active
 set: after each solve, the optimal active set (rows with nonzero multipliers, made linearly
 independent by Gram-Schmidt) defines a *critical region*: the KKT solution of that active set as
 an affine map of theta, and the inequalities (every row's slack >= 0, multiplier signs) under
@@ -63,17 +73,24 @@ evicted) and checked all at once (one float32 matrix-vector product, confirmed i
 region that contains theta gives the exact primal-dual solution, passed to proxsuite as its
 WARM_START (x, y, z) guess, which proxsuite confirms in 0 iterations; the plan is that exact
 solution. When no region contains theta, proxsuite starts from the least violated region's
-solution, then cold, then (rare stalls with a 1e-4 primal residual) from its previous result
-with ``long_max_iter`` iterations; each result is verified here: the KKT system of the active set
-its multipliers indicate must reproduce it and meet every optimality condition (this also
-polishes a solve stopped by the iteration bound), or else its stationarity and
-complementarity residuals are checked directly. proxsuite's own status is never trusted and
-its infeasibility detection is switched off (it flags feasible problems of this family).
+solution, then cold, each with a bounded budget (``max_iter`` x ``max_iter_in``, <= 200
+iterations); each result is verified here: the KKT system of the active set its multipliers
+indicate must reproduce it to 1e-9 and meet every optimality condition. Otherwise the result is
+polished exactly by the primal active-set method of :mod:`controllers.active_set`
+(:mod:`controllers.weighted_polish`: projection onto the hinted hard rows, an elastic variable
+for what remains, so any iterate is a valid start), whose working set defines the region that
+is cached. Only when that fails without proving the hard set infeasible does proxsuite continue
+from its previous result with ``long_max_iter`` x ``long_max_iter_in`` iterations, and its
+result is checked as before (KKT system to ``feasibility_tol``, or stationarity and
+complementarity residuals directly). proxsuite's own status is never trusted and its
+infeasibility detection is switched off (it flags feasible problems of this family).
 
-Measured on this 2-core machine (1,000 random states, v_0 in [0, 11.11], a_0 in [-3, 1],
-obstacle none or 5-80 m, empty caches at start): see the report of the change and
-``python -m evaluation.perf mpc``; a plan from a cached region takes ~0.15-0.2 ms, one that
-needs proxsuite's iterations 1-5 ms.
+Measured on this 2-core machine (loaded by other jobs): in closed loop (``evaluation.benchmark``
+paper, sudden-obstacle, red-light suites, 6 episodes each) the p99 of the decision time went
+from 60-170 ms to 4.5-14 ms (median ~0.1 ms; most decisions follow the previous plan, about
+two thirds of the plans are region hits, ~0.3 ms, the others proxsuite + polish, median ~3 ms,
+the first plan on a new grid ~10-15 ms); see ``python -m evaluation.perf mpc`` for random
+states.
 
 Failures
 --------
@@ -101,6 +118,7 @@ from controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
 from controllers.motion import AffineMotion, interval_grid
 from controllers.mpc import LexMPC
 from controllers.plan import Plan
+from controllers.weighted_polish import ElasticPolish
 
 _PQP = proxsuite.proxqp
 
@@ -114,39 +132,49 @@ class WeightedSettings:
             the minimiser, see the module docstring). Must stay above the exact-penalty
             threshold (~1e4); each plan's active set is certified against it.
         eps_abs: proxsuite's absolute KKT accuracy.
-        max_iter, max_iter_in: proxsuite's bounds on outer and inner iterations.
-        long_max_iter: outer iteration bound of the last attempt, after a solve that stalled
-            with a primal residual below ``stall_residual`` (m/s, m/s^2); a larger residual
-            means an infeasible hard set, left to the fallback at once.
+        max_iter, max_iter_in: proxsuite's bounds on outer and inner iterations (a budget:
+            the active-set polish finishes a truncated solve exactly).
+        long_max_iter, long_max_iter_in: iteration bounds of the last attempt, after a polish
+            that failed without proving the hard set infeasible; when it proved it, a primal
+            residual above ``stall_residual`` (m/s, m/s^2) leaves it to the fallback at once.
         max_regions: critical regions (active sets) cached per interval grid (0: none).
         region_tol: a region contains theta when its inequalities hold to this (m, m/s,
             m/s^2; multipliers relative to the penalty).
         feasibility_tol: a result is accepted when it meets the hard constraints to this
             (m/s, m/s^2); otherwise the next attempt, finally the fallback, takes over.
+        polish_max_iter: bound on the active-set changes of the exact polish.
+        elastic: penalty of the polish's elastic variable, relative to 1 + 2 alpha' (it must
+            exceed the sum of the hard rows' multipliers).
     """
 
     penalty: float = 1.0e5
     eps_abs: float = 1e-8
-    max_iter: int = 60
-    max_iter_in: int = 200
+    max_iter: int = 10
+    max_iter_in: int = 20
     long_max_iter: int = 1500
+    long_max_iter_in: int = 200
     stall_residual: float = 1e-3
     max_regions: int = 64
     region_tol: float = 1e-9
     feasibility_tol: float = 1e-5
+    polish_max_iter: int = 200
+    elastic: float = 1e5
 
     def __post_init__(self) -> None:
-        for name in ("penalty", "eps_abs", "region_tol", "feasibility_tol", "stall_residual"):
+        for name in ("penalty", "eps_abs", "region_tol", "feasibility_tol", "stall_residual",
+                     "elastic"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(
                     f"WeightedSettings.{name} must be a positive number, got {value!r}"
                 )
-        for name in ("max_iter", "max_iter_in", "long_max_iter", "max_regions"):
+        for name in ("max_iter", "max_iter_in", "long_max_iter", "long_max_iter_in",
+                     "max_regions", "polish_max_iter"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"WeightedSettings.{name} must be an int >= 0, got {value!r}")
-        if min(self.max_iter, self.max_iter_in, self.long_max_iter) < 1:
+        if min(self.max_iter, self.max_iter_in, self.long_max_iter, self.long_max_iter_in,
+               self.polish_max_iter) < 1:
             raise ValueError("WeightedSettings iteration bounds must be >= 1")
 
 
@@ -357,7 +385,11 @@ class _WeightedQP:
         self.plan_sl = np.cumsum([0, K + 1, K + 1, K + 1, K])
 
         s = settings
-        qp = _PQP.dense.QP(nz, 1, m_in, False)
+        # The primal-dual factorisation: proxsuite's automatic choice for m_in > nz (the primal
+        # one) costs ~3x more per iteration on these problems (measured 5-7 ms vs 2 ms for
+        # the same ~35 iterations, identical iterates).
+        qp = _PQP.dense.QP(nz, 1, m_in, False, _PQP.dense.HessianType.Dense,
+                           _PQP.dense.DenseBackend.PrimalDualLDLT)
         qs = qp.settings
         qs.eps_abs = s.eps_abs
         qs.eps_rel = 0.0
@@ -375,6 +407,11 @@ class _WeightedQP:
         n_check = int(self.lfin.sum() + self.ufin.sum()) + nz + 1
         self.regions = _Regions(s.max_regions, n_check, nz, 1 + m_in, p)
         self.zscale = 1.0 + 2.0 * max(self.alpha_s, self.beta_s)
+        obstacle_rows = np.flatnonzero(self.kinds == "obstacle")
+        self.polisher = ElasticPolish(
+            H, self.A, self.C, np.isin(self.kinds, ("speed", "accel", "jerk")), self.lfin,
+            self.ufin, n, params.comfort_accel, obstacle_rows, s.elastic * self.zscale,
+        )
 
     # ---------------------------------------------------------------- data
     def theta(self, v0: float, a0: float, vdes: float, x_obs: np.ndarray) -> np.ndarray:
@@ -396,7 +433,8 @@ class _WeightedQP:
         ``"inaccurate"`` (hard constraints met, optimality not verified or not certified) or
         ``"failed"`` (z is None: no finite point meeting the hard constraints).
         source: ``"region"`` (theta in a cached critical region: exact warm start), ``"near"``
-        (warm start from the least violated region) or ``"cold"``.
+        (warm start from the least violated region), ``"cold"``, ``"polish"`` (a truncated
+        proxsuite solve finished by the active-set method) or ``"long"``.
         """
         g, b, l, u = self.vectors(th)
         qp = self.qp
@@ -417,6 +455,7 @@ class _WeightedQP:
                 status = "optimal" if self.regions.certified[r] else "inaccurate"
                 return x0, status, "region"
         best: np.ndarray | None = None
+        infeasible = False
         attempts = ("near", "cold", "long") if r >= 0 else ("cold", "long")
         for source in attempts:
             if source == "near":
@@ -425,15 +464,17 @@ class _WeightedQP:
             elif source == "cold":
                 qp.settings.initial_guess = _PQP.InitialGuess.NO_INITIAL_GUESS
                 qp.solve()
-            else:  # rare stalls (primal residual ~1e-4 at the bound): continue much longer
-                if not qp.results.info.pri_res <= self.settings.stall_residual:
-                    break  # far from feasible: most likely an infeasible hard set
+            else:  # the polish failed without proving infeasibility: proxsuite much longer
+                if infeasible and not qp.results.info.pri_res <= self.settings.stall_residual:
+                    break  # the elastic QP kept tau > 0: an infeasible hard set
                 qp.settings.initial_guess = _PQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
                 qp.settings.max_iter = self.settings.long_max_iter
+                qp.settings.max_iter_in = self.settings.long_max_iter_in
                 try:
                     qp.solve()
                 finally:
                     qp.settings.max_iter = self.settings.max_iter
+                    qp.settings.max_iter_in = self.settings.max_iter_in
             res = qp.results
             z = res.x
             if not np.all(np.isfinite(z)):
@@ -442,6 +483,14 @@ class _WeightedQP:
             # indicate gives the exact solution, verified by the region's inequalities (primal
             # feasibility of every row, multiplier signs); that also polishes a solve stopped
             # by the iteration bound.
+            exact, certified = self._add_region(z.copy(), res.z.copy(), th, l, u, 1e-9)
+            if exact is not None and self._feasible(exact, b, l, u):
+                return exact, ("optimal" if certified else "inaccurate"), source
+            # Exact polishing: the primal active-set method from proxsuite's iterate.
+            exact, certified = self._polish(z, res.z, th, g, b, l, u)
+            if exact is not None:
+                return exact, ("optimal" if certified else "inaccurate"), "polish"
+            infeasible = infeasible or self.polisher.infeasible
             exact, certified = self._add_region(z.copy(), res.z.copy(), th, l, u)
             if exact is not None and self._feasible(exact, b, l, u):
                 return exact, ("optimal" if certified else "inaccurate"), source
@@ -484,15 +533,46 @@ class _WeightedQP:
             and np.all(cz[1:] <= u[h] + tol)
         )
 
+    def _polish(self, z: np.ndarray, dual: np.ndarray, th: np.ndarray, g: np.ndarray,
+                b: np.ndarray, l: np.ndarray, u: np.ndarray) -> tuple[np.ndarray | None, bool]:
+        """Exact solution from an approximate one by the active-set method, verified.
+
+        :mod:`controllers.weighted_polish` ends at an exact vertex/face of the QP; its
+        working set is then the active set of :meth:`_region` (exact KKT solution, region
+        cached, certificate for (11)). Returns (solution or None, certified).
+        """
+        out = self.polisher.solve(z, dual, g, b, l, u, self.settings.polish_max_iter)
+        if out is None:
+            return None, False
+        zp, rows, upper = out
+        # The active-set method's point meets every row to round-off and its multipliers have
+        # the right signs. The region's affine map (a KKT solve with the 2e5-scale penalties)
+        # reproduces it only to ~1e-8 (m, m/s), so the map's slacks are checked to 1e-7 and
+        # the point returned is the active-set method's.
+        exact, certified = self._region(np.array(rows, dtype=int), np.array(upper, dtype=bool),
+                                        th, zp, slack_tol=1e-7)
+        if (exact is None or float(np.max(np.abs(exact - zp))) > 1e-7
+                or not self._feasible(zp, b, l, u, tol=1e-9)):
+            return None, False
+        if not certified:
+            # A degenerate vertex: the basis' derivative test is inconclusive. The set of
+            # penalty scales at which zp is optimal is an interval (the KKT conditions are
+            # linear in the scale and the multipliers), so zp optimal at the paper's alpha,
+            # beta as well certifies it for (11): the active-set method from zp must not move.
+            g_paper = g + (self.params.alpha / self.alpha_s - 1.0) * self.dg
+            certified = self.polisher.stays_optimal(zp, rows, upper, g_paper, b, l, u,
+                                                    self.settings.polish_max_iter)
+        return zp, certified
+
     def _add_region(self, z: np.ndarray, dual: np.ndarray, th: np.ndarray, l: np.ndarray,
-                    u: np.ndarray) -> tuple[np.ndarray | None, bool]:
+                    u: np.ndarray, slack_tol: float | None = None
+                    ) -> tuple[np.ndarray | None, bool]:
         """Verify an approximate solution through the KKT system of its active set.
 
         Returns the exact KKT solution of that active set at theta when it satisfies all the
         optimality conditions (then its critical region is cached), else None; and whether the
         active set is certified for every larger penalty scale, i.e. for (11) itself.
         """
-        nz, p = self.nz, self.p
         cz = self.C @ z
         ztol = 1e-7 * self.zscale * 1e-3
         cand = np.flatnonzero(np.abs(dual) > ztol)
@@ -501,7 +581,20 @@ class _WeightedQP:
         keep = slack <= 1e-3  # loose: the region check below decides
         cand, upper = cand[keep], upper[keep]
         order = np.argsort(-np.abs(dual[cand]))
-        cand, upper = cand[order], upper[order]
+        tol = self.settings.feasibility_tol if slack_tol is None else slack_tol
+        return self._region(cand[order], upper[order], th, z, slack_tol=tol)
+
+    def _region(self, cand: np.ndarray, upper: np.ndarray, th: np.ndarray, z: np.ndarray,
+                slack_tol: float) -> tuple[np.ndarray | None, bool]:
+        """The exact KKT solution of an active set at theta, verified, and its certificate.
+
+        cand, upper: candidate active rows of C (in order of preference) and their sides
+        (True: upper bound); a linearly independent subset, with the equality, is the active
+        set. Returns (exact solution or None, certified) as :meth:`_add_region`; the region is
+        cached when its inequalities hold to 1e-7 at theta. slack_tol: the inactive rows'
+        slacks accepted at theta (m, m/s, m/s^2).
+        """
+        nz, p = self.nz, self.p
         # Linearly independent active rows (the equality first), by Gram-Schmidt.
         Qb = np.zeros((nz, nz))
         Qb[0] = self.A[0] / np.linalg.norm(self.A[0])
@@ -563,7 +656,7 @@ class _WeightedQP:
         wt = W @ th
         n_slack = W.shape[0] - len(rows)
         if (
-            np.min(wt[:n_slack], initial=0.0) < -self.settings.feasibility_tol
+            np.min(wt[:n_slack], initial=0.0) < -slack_tol
             or np.min(wt[n_slack:], initial=0.0) < -1e-7
             or np.max(np.abs(exact - z)) > 1e-4
         ):
@@ -616,7 +709,8 @@ class WeightedMPC(ClosedLoopMPC):
 
     Attributes:
         stats: counts of plans by how they were obtained (``"region"``: exact warm start,
-            ``"cold"``: proxsuite from scratch, ``"fallback"``, ``"uncertified"``).
+            ``"near"`` / ``"cold"``: proxsuite alone, ``"polish"``: proxsuite then the
+            active-set polish, ``"long"``, ``"fallback"``; ``"inaccurate"``: not certified).
     """
 
     _env_hint = "WeightedMPC(env=env)"
@@ -638,7 +732,8 @@ class WeightedMPC(ClosedLoopMPC):
         self.settings = settings or WeightedSettings()
         self._qps: dict[tuple, _WeightedQP] = {}
         self._fallback: LexMPC | None = None
-        self.stats = {"region": 0, "near": 0, "cold": 0, "long": 0, "fallback": 0, "inaccurate": 0}
+        self.stats = {"region": 0, "near": 0, "cold": 0, "long": 0, "polish": 0, "fallback": 0,
+                      "inaccurate": 0}
         self._init_closed_loop(env, lead_brake_decel, gap, stop_margin, replan_tolerance,
                                compensation)
 

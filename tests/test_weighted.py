@@ -274,3 +274,158 @@ def test_against_clarabel() -> None:
     assert worst["optimal"] <= 1e-4, worst
     assert worst["optimal_inaccurate"] <= 5e-3, worst  # Clarabel's own accuracy there
     assert worst["alpha=1e6"] <= 1e-5, worst
+
+
+# ---------------------------------------------------------------------------------------------
+# States that were slow in closed loop (evaluation.benchmark, paper / sudden-obstacle /
+# red-light suites): proxsuite needed 10^3-10^4 iterations there (0.1-1.5 s), and the exact
+# polishing by the active-set method (controllers.weighted_polish) now finishes them. The plans
+# must be the minimisers of the QP itself: checked against Clarabel on the same rescaled QP.
+
+ENV_BOUNDS = ((-6.5, 1.5), 10.0)  # accel bounds (m/s^2) and jerk bound (m/s^3) of the env
+SLOW_STATES = [  # (v0, a0, vdes, obstacle, first_interval)
+    (0.0, 0.0, 11.11, 0.0, None),  # at rest at the stop line
+    (0.0, 0.0036, 11.11, 0.0, None),
+    (0.0995, -0.1991, 11.11, 0.03, None),  # creeping to it
+    (0.5142, -1.0285, 11.11, 0.17, None),
+    (0.8141, -1.23, 11.11, 0.4, None),
+    (1.6045, -1.23, 11.11, 1.19, None),
+    (2.5064, -1.23, 5.55, 2.7578, None),
+    (4.315, -0.4422, 5.55, 9.84, None),
+    (5.1375, -1.23, 11.11, 10.9152, None),
+    (11.11, 0.0, 11.11, 99.52, 0.6),  # short first intervals of the absolute-time grid
+    (11.092, -0.043, 11.11, 98.99, 0.9),
+    (10.691, 0.948, 11.11, 99.06, 0.1),
+    (7.78, -3.7, 11.11, 10.25, 0.4),
+]
+
+
+def _env_mpc() -> WeightedMPC:
+    mpc = WeightedMPC()
+    mpc._accel_bounds, mpc._max_jerk = ENV_BOUNDS  # as bound to BusDecel-v0
+    return mpc
+
+
+def _rescaled_clarabel(cp, q, th: np.ndarray):
+    """The rescaled QP that WeightedMPC solves, from its own matrices, solved by Clarabel."""
+    g, b, l, u = q.vectors(th)
+    z = cp.Variable(q.nz)
+    fl, fu = np.isfinite(l), np.isfinite(u)
+    cons = [q.A @ z == b, q.C[fl] @ z >= l[fl], q.C[fu] @ z <= u[fu]]
+    obj = 0.5 * cp.quad_form(z, cp.psd_wrap(0.5 * (q.H + q.H.T))) + g @ z
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    prob.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12,
+               max_iter=500)
+    return prob.status, z.value
+
+
+def _objective(q, th: np.ndarray, z: np.ndarray) -> float:
+    g = q.vectors(th)[0]
+    return float(0.5 * z @ q.H @ z + g @ z)
+
+
+def _plan_z(q, plan: Plan) -> np.ndarray:
+    """z = (u, s, w) of a plan: accelerations a_1..a_{K-1}, their excesses, the overlaps."""
+    return np.concatenate([plan.accel[1:-1], plan.comfort_slack, plan.collision_slack])
+
+
+@pytest.mark.parametrize("state", SLOW_STATES)
+def test_slow_closed_loop_states_are_exact_minimisers(state: tuple) -> None:
+    cp = pytest.importorskip("cvxpy")
+    if "CLARABEL" not in cp.installed_solvers():
+        pytest.skip("Clarabel not installed")
+    v0, a0, vdes, obstacle, first = state
+    mpc = _env_mpc()
+    plan = mpc.plan(v0, a0, vdes, obstacle, first_interval=first)
+    # "inaccurate": the plan is the rescaled QP's minimiser but not certified for (11)'s
+    # alpha (at (7.78, -3.7) the speed terms' trade-off exceeds the exact-penalty margin).
+    # The stop-line states are certified.
+    assert plan.status == "optimal" if obstacle < 20.0 and a0 > -3.0 else plan.status in (
+        "optimal", "inaccurate")
+    check_hard(plan)
+    assert np.max(plan.accel[1:-1]) <= ENV_BOUNDS[0][1] + TOL
+    q = mpc._qp(first)
+    th = q.theta(v0, a0, vdes, plan.obstacle)
+    status, zc = _rescaled_clarabel(cp, q, th)
+    assert status in ("optimal", "optimal_inaccurate")
+    np.testing.assert_allclose(plan.accel[1:-1], zc[: q.n], atol=1e-6)
+    # no feasible point does better (Clarabel's is feasible to ~1e-9)
+    z = _plan_z(q, plan)
+    assert _objective(q, th, z) <= _objective(q, th, zc) + 1e-6 * (1.0 + abs(_objective(q, th, zc)))
+    # The active set found is cached: the same state again is a region hit, the same plan
+    # (the region's affine map reproduces the active-set point to round-off, ~1e-9).
+    hits = mpc.stats["region"]
+    again = mpc.plan(v0, a0, vdes, obstacle, first_interval=first)
+    assert mpc.stats["region"] == hits + 1
+    np.testing.assert_allclose(again.accel, plan.accel, atol=1e-7)
+
+
+def test_polish_from_any_guess_reaches_the_minimiser() -> None:
+    # The elastic active-set polish needs no feasible start: from zeros, from a far point and
+    # with wrong multiplier hints it ends at the plan of the full solve.
+    rng = np.random.default_rng(7)
+    for v0, a0, vdes, obstacle, first in SLOW_STATES[::3]:
+        mpc = _env_mpc()
+        plan = mpc.plan(v0, a0, vdes, obstacle, first_interval=first)
+        q = mpc._qp(first)
+        th = q.theta(v0, a0, vdes, plan.obstacle)
+        g, b, l, u = q.vectors(th)
+        for guess, dual in ((np.zeros(q.nz), np.zeros(q.m)),
+                            (rng.normal(0.0, 3.0, q.nz), rng.normal(0.0, 1e5, q.m))):
+            out = q.polisher.solve(guess, dual, g, b, l, u, max_iter=300)
+            assert out is not None and not q.polisher.infeasible
+            z, rows, upper = out
+            np.testing.assert_allclose(z[: q.n], plan.accel[1:-1], atol=1e-7)
+            assert q._feasible(z, b, l, u, tol=1e-9)
+            assert len(rows) == len(upper) and all(0 <= i < q.m for i in rows)
+
+
+def test_polish_detects_infeasible_hard_set() -> None:
+    # 0.1 m/s while braking at 3 m/s^2: the elastic variable cannot reach 0.
+    mpc = WeightedMPC()
+    plan = mpc.plan(0.1, -3.0, 11.11, 30.0)
+    assert plan.status == "infeasible"
+    q = mpc._qp(None)
+    th = q.theta(0.1, -3.0, 11.11, plan.obstacle)
+    g, b, l, u = q.vectors(th)
+    assert q.polisher.solve(np.zeros(q.nz), np.zeros(q.m), g, b, l, u, max_iter=300) is None
+    assert q.polisher.infeasible
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    v0=st.floats(0.0, 2.0),
+    a0=st.floats(-1.3, 0.2),
+    gap=st.floats(0.0, 3.0),
+    first=st.one_of(st.none(), st.sampled_from([0.1, 0.3, 0.5, 0.9])),
+)
+def test_near_stop_states_match_clarabel(v0: float, a0: float, gap: float,
+                                         first: float | None) -> None:
+    # The family of the slow states: slow, decelerating, a stop line within a few metres.
+    cp = pytest.importorskip("cvxpy")
+    if "CLARABEL" not in cp.installed_solvers():
+        pytest.skip("Clarabel not installed")
+    mpc = _env_mpc()
+    plan = mpc.plan(v0, a0, 11.11, gap, first_interval=first)
+    q = mpc._qp(first)
+    th = q.theta(v0, a0, 11.11, plan.obstacle)
+    status, zc = _rescaled_clarabel(cp, q, th)
+    if status not in ("optimal", "optimal_inaccurate"):
+        assert status == "infeasible" and plan.status == "infeasible"
+        return
+    assert plan.status in ("optimal", "inaccurate")
+    check_hard(plan)
+    np.testing.assert_allclose(plan.accel[1:-1], zc[: q.n], atol=1e-6)
+    if plan.status == "optimal":  # certified: also the minimiser at 100x the penalty
+        g, b, l, u = q.vectors(th)
+        zp = _plan_z(q, plan)
+        assert q.polisher.stays_optimal(zp, [], [], g + 99.0 * q.dg, b, l, u, 300, tol=1e-6)
+
+
+def test_settings_of_the_polish() -> None:
+    with pytest.raises(ValueError, match="polish_max_iter"):
+        WeightedSettings(polish_max_iter=-1)
+    with pytest.raises(ValueError, match="elastic"):
+        WeightedSettings(elastic=0.0)
+    with pytest.raises(ValueError, match="iteration bounds"):
+        WeightedSettings(polish_max_iter=0)
