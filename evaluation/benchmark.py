@@ -15,7 +15,8 @@ number of workers or the backend, so every backend returns the same numbers for 
 Output (``--out DIR``, default ``results/bench-<time>``): ``results.json`` (a list of rows, one
 per (controller, suite), with the keys of DESIGN.md §3 "Benchmark output" and more, see
 :func:`evaluation.metrics.aggregate`), ``results.csv``, ``episodes.csv`` (one line per
-episode), ``table.md``, ``command.txt`` and the figures of :mod:`evaluation.bench_plots`.
+episode), ``table.md``, ``summary.md`` (per controller, means over the suites),
+``command.txt`` and the figures of :mod:`evaluation.bench_plots`.
 """
 
 from __future__ import annotations
@@ -28,8 +29,9 @@ import os
 import shlex
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime
 from multiprocessing import get_context
@@ -168,11 +170,24 @@ def make_chunks(controllers: Sequence[str], suites: Sequence[Suite], episodes: i
     return chunks
 
 
-def _worker_init() -> None:
-    # one BLAS/torch thread per worker: the workers already use every core
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+#: Environment of the worker processes: one BLAS / OpenMP thread each (the workers already use
+#: every core; two OpenBLAS threads per worker made a 1024x31 matrix product 40x slower on the
+#: loaded 2-core machine), and no display.
+WORKER_ENVIRONMENT = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                      "OPENBLAS_NUM_THREADS": "1", "SDL_VIDEODRIVER": "dummy"}
+
+
+@contextmanager
+def _worker_environment() -> Iterator[None]:
+    """Set :data:`WORKER_ENVIRONMENT` (unless the user set a variable) while workers spawn:
+    they read it when they start, before numpy or torch is imported."""
+    added = {k: v for k, v in WORKER_ENVIRONMENT.items() if k not in os.environ}
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
 
 
 def _run_local(chunks: Sequence[Chunk], workers: int, progress: bool
@@ -186,8 +201,8 @@ def _run_local(chunks: Sequence[Chunk], workers: int, progress: bool
                 bar.update(len(c.episodes))
                 yield res
             return
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
-                                 initializer=_worker_init) as pool:
+        with _worker_environment(), ProcessPoolExecutor(
+                max_workers=workers, mp_context=get_context("spawn")) as pool:
             futures = {pool.submit(run_chunk, c): c for c in chunks}
             for fut in as_completed(futures):
                 bar.update(len(futures[fut].episodes))
@@ -209,6 +224,7 @@ def _run_ray(chunks: Sequence[Chunk], workers: int, address: str | None, progres
         if address:
             ray.init(address=address, **kwargs)
         else:
+            kwargs["runtime_env"] = {"env_vars": dict(WORKER_ENVIRONMENT)}
             ray.init(num_cpus=workers, **kwargs)
     remote = ray.remote(num_cpus=1)(run_chunk)
     total = sum(len(c.episodes) for c in chunks)
@@ -292,6 +308,30 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+#: Columns of :func:`summary_table` (means over the suites of each controller's rows).
+SUMMARY_COLUMNS: tuple[str, ...] = (
+    "collision_rate", "avoidable_collision_rate", "comfort_excess_time", "safety_excess_time",
+    "passenger_steps", "passenger_falls", "jerk_rms", "speed_ratio", "stop_error",
+    "red_light_violations", "shield_interventions", "decision_ms_median", "decision_ms_p99")
+
+
+def summary_table(rows: Sequence[dict[str, Any]]) -> str:
+    """One line per controller: each column the mean over its suites (unweighted; a suite
+    where a metric is undefined, e.g. no stop, is left out of that column's mean)."""
+    spec = {k: (h, f) for k, h, f in TABLE_COLUMNS}
+    head = ["controller", "suites"] + [spec[k][0] for k in SUMMARY_COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in dict.fromkeys(r["controller"] for r in rows):
+        mine = [r for r in rows if r["controller"] == name]
+        cells = [name, str(len(mine))]
+        for k in SUMMARY_COLUMNS:
+            vals = [float(r[k]) for r in mine
+                    if r.get(k) is not None and math.isfinite(float(r[k]))]
+            cells.append(_fmt(float(np.mean(vals)) if vals else None, spec[k][1]))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def _json_safe(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
@@ -325,8 +365,9 @@ def write_results(result: BenchmarkResult, out: Path, command: str,
             w.writerows(eps)
         written.append(out / "episodes.csv")
     (out / "table.md").write_text(markdown_table(result.rows) + "\n")
+    (out / "summary.md").write_text(summary_table(result.rows) + "\n")
     (out / "command.txt").write_text(command + "\n")
-    written += [out / "table.md", out / "command.txt"]
+    written += [out / "table.md", out / "summary.md", out / "command.txt"]
     if plots and result.rows:
         from evaluation.bench_plots import draw_all
 
@@ -416,6 +457,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = "lexbus bench " + " ".join(shlex.quote(a) for a in argv)
     write_results(result, out, command, args.json, plots=not args.no_plots)
     print(markdown_table(result.rows))
+    print("\nPer controller, means over the suites:\n")
+    print(summary_table(result.rows))
     busiest = sorted(result.worker_seconds.items(), key=lambda kv: -kv[1])
     share = ", ".join(f"{k} {v:.0f} s" for k, v in busiest[:6])
     print(f"\n{len(result.episodes)} episodes in {result.seconds:.1f} s wall; worker time by "

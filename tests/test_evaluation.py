@@ -224,7 +224,8 @@ def test_cli_writes_table_csv_json_and_figures(tmp_path, capsys) -> None:
     assert code == 0
     rows = json.loads((tmp_path / "rows.json").read_text())
     assert [r["controller"] for r in rows] == ["ttc-brake", "idm"]
-    for name in ("results.json", "results.csv", "episodes.csv", "table.md", "command.txt",
+    for name in ("results.json", "results.csv", "episodes.csv", "table.md", "summary.md",
+                 "command.txt",
                  "figures/metrics.png", "figures/comfort-vs-safety.png",
                  "figures/trajectories-paper.png"):
         assert (out / name).exists(), name
