@@ -15,7 +15,7 @@ from collections.abc import Sequence
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("evaluation.demo", "run one episode with the lexicographic MPC and print its metrics"),
     "perf": ("evaluation.perf", "performance benchmarks (env, mpc, ...)"),
-    "figures": ("evaluation.figures", "write the paper's figures as PNG files"),
+    "figures": ("evaluation.figures", "write every figure (the paper's and a quick benchmark's)"),
     "video": ("evaluation.video", "record an episode (BusTraffic-v0, BusDecel-v0) to MP4"),
     "train": ("training.train", "train a PPO / SAC / TD3 agent, with or without the shield"),
     "identify": ("evaluation.identify", "actuator delay and offset from logs, eq. (12), Fig. 7"),
