@@ -116,8 +116,10 @@ def _number(name: str, value: Any, *, positive: bool = True, allow_zero: bool = 
     return value
 
 
-def _merge(base: dict[str, Any], update: Mapping[str, Any], path: str = "") -> dict[str, Any]:
-    """Merge ``update`` into a deep copy of ``base``; unknown keys are a ValueError."""
+def _merge(base: dict[str, Any], update: Mapping[str, Any], path: str = "",
+           open_keys: tuple[str, ...] = _OPEN_KEYS) -> dict[str, Any]:
+    """Merge ``update`` into a deep copy of ``base``; unknown keys are a ValueError, except
+    inside the top-level ``open_keys`` (validated by their own dataclasses)."""
     out = copy.deepcopy(base)
     if not isinstance(update, Mapping):
         raise ValueError(f"config{path} must be a dict, got {update!r}")
@@ -125,7 +127,7 @@ def _merge(base: dict[str, Any], update: Mapping[str, Any], path: str = "") -> d
         name = f"{path}.{key}" if path else str(key)
         if key not in out:
             raise ValueError(f"unknown config key '{name}'; valid: {', '.join(sorted(out))}")
-        if not path and key in _OPEN_KEYS:
+        if not path and key in open_keys:
             if isinstance(value, Mapping) and isinstance(out[key], Mapping):
                 merged = dict(out[key])
                 merged.update(value)
@@ -133,7 +135,7 @@ def _merge(base: dict[str, Any], update: Mapping[str, Any], path: str = "") -> d
             else:
                 out[key] = copy.deepcopy(value)
         elif isinstance(out[key], dict):
-            out[key] = _merge(out[key], value, name)
+            out[key] = _merge(out[key], value, name, open_keys)
         else:
             out[key] = copy.deepcopy(value)
     return out

@@ -9,7 +9,6 @@ and agent of this project drives it unchanged. See :class:`BusTrafficEnv`.
 
 from __future__ import annotations
 
-import copy
 import math
 import struct
 from collections.abc import Mapping
@@ -25,7 +24,7 @@ from highway_env.envs.common.graphics import EnvViewer
 from highway_env.envs.common.observation import ObservationType
 
 from bus_env.dynamics import LongitudinalDynamics, PhysicalLimits, Segment, make_actuator
-from bus_env.env import _DEFAULT_REWARD, _excess, _number
+from bus_env.env import _DEFAULT_REWARD, _excess, _merge, _number
 from bus_env.observation import OBSERVATION_FIELDS, ObservationView, observation_bounds
 from bus_env.params import BusParams
 from bus_env.scenario import (
@@ -113,29 +112,6 @@ class TrafficSpawn(_Spawn):
                 raise ValueError(f"traffic.{name} must be a [min, max] pair of counts, "
                                  f"got {getattr(self, name)!r}")
         _check_number("traffic.brake_decel[1]", self.brake_decel[1], 0.0, 20.0)
-
-
-def _merge(base: dict[str, Any], update: Mapping[str, Any], path: str = "") -> dict[str, Any]:
-    """Merge ``update`` into a deep copy of ``base``; unknown keys are a ValueError."""
-    out = copy.deepcopy(base)
-    if not isinstance(update, Mapping):
-        raise ValueError(f"config{path} must be a dict, got {update!r}")
-    for key, value in update.items():
-        name = f"{path}.{key}" if path else str(key)
-        if key not in out:
-            raise ValueError(f"unknown config key '{name}'; valid: {', '.join(sorted(out))}")
-        if not path and key in _OPEN_KEYS:
-            if isinstance(value, Mapping) and isinstance(out[key], Mapping):
-                merged = dict(out[key])
-                merged.update(value)
-                out[key] = merged
-            else:
-                out[key] = copy.deepcopy(value)
-        elif isinstance(out[key], dict):
-            out[key] = _merge(out[key], value, name)
-        else:
-            out[key] = copy.deepcopy(value)
-    return out
 
 
 def _combined_excess(segments: list[Segment], s0: float, v0: float, frame: RouteFrame,
@@ -346,7 +322,7 @@ class BusTrafficEnv(AbstractEnv):
 
     def configure(self, config: Mapping[str, Any] | None) -> None:
         """Merge ``config`` over the defaults, validate it and rebuild the components."""
-        cfg = _merge(self.default_config(), config or {})
+        cfg = _merge(self.default_config(), config or {}, open_keys=_OPEN_KEYS)
         self.dt = _number("dt", cfg["dt"])
         self.max_jerk = _number("max_jerk", cfg["max_jerk"])
         self.desired_speed = _number("desired_speed", cfg["desired_speed"])
