@@ -40,6 +40,14 @@ def steps_per_second(env_id: str, steps: int, seed: int = 0, repeats: int = 3,
     rng = np.random.default_rng(seed)
     space = env.action_space
     actions = rng.uniform(space.low, space.high, size=(steps, *space.shape)).astype(space.dtype)
+    best = best_steps_per_second(env, actions, seed, repeats)
+    env.close()
+    return best
+
+
+def best_steps_per_second(env: Any, actions: Sequence[Any], seed: int, repeats: int) -> float:
+    """Best of ``repeats`` timings of stepping ``env`` through ``actions`` (steps per second);
+    episodes that end are reset inside the timed loop (as in training)."""
     best = 0.0
     for r in range(repeats):
         env.reset(seed=seed + r)
@@ -49,9 +57,7 @@ def steps_per_second(env_id: str, steps: int, seed: int = 0, repeats: int = 3,
             _, _, terminated, truncated, _ = step(a)
             if terminated or truncated:
                 reset()
-        elapsed = time.perf_counter() - t0
-        best = max(best, steps / elapsed)
-    env.close()
+        best = max(best, len(actions) / (time.perf_counter() - t0))
     return best
 
 

@@ -10,12 +10,13 @@ second of its simulation (policy frequency 1 Hz, five 0.2 s simulation steps).
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
+from evaluation.perf import best_steps_per_second
 
 
 def timed_steps(env_id: str, steps: int, seed: int = 0, repeats: int = 2,
@@ -38,16 +39,7 @@ def timed_steps(env_id: str, steps: int, seed: int = 0, repeats: int = 2,
         raise ValueError(f"{env_id}: unsupported action space {space}")
     base = env.unwrapped
     step_time = 1.0 / float(base.config["policy_frequency"])
-    best = 0.0
-    for r in range(repeats):
-        env.reset(seed=seed + r)
-        step, reset = env.step, env.reset
-        t0 = time.perf_counter()
-        for a in actions:
-            _, _, terminated, truncated, _ = step(a)
-            if terminated or truncated:
-                reset()
-        best = max(best, steps / (time.perf_counter() - t0))
+    best = best_steps_per_second(env, actions, seed, repeats)
     env.close()
     return {"steps_per_s": best, "simulated_s_per_s": best * step_time, "step_s": step_time}
 
