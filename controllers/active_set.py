@@ -29,16 +29,25 @@ Two specialisations for one-row equality tasks (rank-one Hessian 2 c c^T, the sp
 the paper's LexPs), where each step has a closed form: :func:`solve_rank_one` (one task) and
 :func:`solve_rank_one_chain` (a lexicographic run of them as one active set, its working set
 and factorisation carried from task to task).
+
+Implementation: the iterations of :func:`solve_active_set` and :func:`solve_rank_one_chain`
+run compiled (:mod:`controllers.active_set_kernels`, numba), with the factorisation of the
+working rows updated per change (a Householder reflection per added row, Givens rotations per
+removed one); the functions here prepare the working set and the one-sided rows and check
+the input. Measured on 1,000 random states of LexP (10): the chain from ~1.3 ms to ~0.05 ms
+per plan, the slack levels' QPs from ~2.3 ms to ~0.1 ms. :func:`solve_rank_one` stays in
+NumPy (LAPACK per step): it is the reference the tests compare the chain with.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import lapack
+
+from controllers.active_set_kernels import active_set_kernel, chain_kernel
 
 
 @dataclass
@@ -49,63 +58,6 @@ class ActiveSetResult:
     working_set: list[tuple[int, int]]
     iterations: int
     converged: bool
-
-
-def _qr_complete(AT: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Full Q (n x n) and the k x k triangle R of A^T = Q [R; 0], by LAPACK directly.
-
-    numpy.linalg costs ~35 us per call on such tiny matrices (wrapper overhead); the raw
-    LAPACK routines cost ~5 us. R is returned with the strict lower triangle left as LAPACK's
-    reflector data: only ``dtrtrs`` (which reads the upper triangle alone) uses it.
-    """
-    n, k = AT.shape
-    qr, tau, _, _ = lapack.dgeqrf(AT)
-    full = np.zeros((n, n), order="F")
-    full[:, :k] = qr
-    q, _, _ = lapack.dorgqr(full, tau)
-    return q, qr[:k, :k]
-
-
-def _qr_append(Q: np.ndarray, R: np.ndarray, k: int, a: np.ndarray) -> None:
-    """Update A^T = Q [R; 0] (Q n x n, R[:k, :k]) in place for a new last row a of A.
-
-    One Householder reflection H of the trailing part t = (Q^T a)[k:] onto alpha e_1
-    (alpha = -sign(t_0) |t|, no cancellation): Q[:, k:] <- Q[:, k:] H, and R gains the column
-    ((Q^T a)[:k], alpha). The row must be independent of the others (|t| > 0), as every row a
-    blocking step adds is (it has a nonzero component along the step, which lies in the null
-    space of the others).
-    """
-    w = Q.T @ a
-    t = w[k:]
-    sigma = math.sqrt(float(t @ t))
-    alpha = -sigma if t[0] >= 0.0 else sigma
-    v = t.copy()
-    v[0] -= alpha
-    vv = float(v @ v)
-    if vv > 0.0:
-        Q2 = Q[:, k:]
-        Q2 -= np.outer(Q2 @ v, v * (2.0 / vv))
-    R[:k, k] = w[:k]
-    R[k, k] = alpha
-
-
-def _psd_solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """A solution of M x = b for symmetric PSD M with b in range(M) (pivoted Cholesky).
-
-    Directions in the null space of M get 0: for the least-squares objectives of the
-    hierarchy every gradient lies in range(M), so any solution is a minimiser.
-    """
-    tol = 1e-13 * (1.0 + abs(M).max())
-    c, piv, rank, _ = lapack.dpstrf(M, tol=tol, lower=0)
-    if rank == 0 or c[0, 0] ** 2 <= tol:  # dpstrf never tests the first pivot against tol
-        return np.zeros_like(b)
-    perm = piv[:rank] - 1
-    U = c[:rank, :rank]
-    y = lapack.dtrtrs(U, b[perm], lower=0, trans=1)[0]
-    y = lapack.dtrtrs(U, y, lower=0, trans=0)[0]
-    x = np.zeros_like(b)
-    x[perm] = y
-    return x
 
 
 def _independent_rows(C: np.ndarray, candidates: list[tuple[int, int]]) -> list[tuple[int, int]]:
@@ -214,70 +166,15 @@ def solve_active_set(
     # solve_rank_one_chain); slack = h - G x is updated with every step.
     G, slack, orig, nu, where_g = _one_sided(C, lower, upper, cache)
     slack -= G @ x
-    excluded = [g for i, _ in W for g in where_g.get(i, ())]
-    ratio = np.empty(len(orig))
+    orig_a, g_up, g_lo = _one_sided_index(m, orig, where_g, nu, cache)
     row_scale = 1e-12 * float(np.abs(C).max(initial=0.0)) * n
-    mu_scale = 1e-10
-    q = None
-    R = np.zeros((n, n))  # R[:k, :k] of C_W^T = Q [R; 0] (upper triangle; below it: unused)
-    factored = False
-    for it in range(max_iter):
-        k = len(W)
-        grad = H @ x + g
-        if k:
-            if not factored:
-                q, r0 = _qr_complete(C[[i for i, _ in W]].T)
-                R[:k, :k] = r0
-                factored = True
-            r = R[:k, :k]
-            Z = q[:, k:]
-            if Z.shape[1]:
-                p = Z @ _psd_solve(Z.T @ H @ Z, -(Z.T @ grad))
-            else:
-                p = np.zeros(n)
-        else:
-            p = _psd_solve(H, -grad)
-        p_max = float(np.abs(p).max(initial=0.0))
-        if p_max <= 1e-12 * (1.0 + float(np.abs(x).max(initial=0.0))):
-            if not k:
-                return ActiveSetResult(x, W, it, True)
-            # Multipliers from the QR of A^T: grad + A^T mu = 0  ->  R mu = -Q1^T grad.
-            mu = lapack.dtrtrs(r, -(q[:, :k].T @ grad), lower=0)[0].tolist()
-            worst, worst_val = -1, -mu_scale * (1.0 + float(np.abs(grad).max(initial=0.0)))
-            for j, (_, side) in enumerate(W):
-                if side and side * mu[j] < worst_val:
-                    worst, worst_val = j, side * mu[j]
-            if worst < 0:
-                return ActiveSetResult(x, W, it, True)
-            for gi in where_g.get(W[worst][0], ()):
-                excluded.remove(gi)
-            del W[worst]
-            factored = False
-            continue
-        # Ratio test: rows not in W that p moves towards their bound, by more than the
-        # round-off of a row in the span of W (~1e-16 |C_i| |p|; such a row must never block).
-        Gp = G @ p
-        if excluded:
-            Gp[excluded] = 0.0
-        ratio.fill(np.inf)
-        np.divide(slack, Gp, out=ratio, where=Gp > row_scale * p_max)
-        g_block = int(ratio.argmin()) if ratio.size else -1
-        alpha = 1.0
-        if g_block >= 0 and ratio[g_block] < 1.0:
-            alpha = max(float(ratio[g_block]), 0.0)
-        else:
-            g_block = -1
-        x += alpha * p
-        slack -= alpha * Gp
-        if g_block >= 0:
-            i_in = orig[g_block]
-            W.append((i_in, 1 if g_block < nu else -1))
-            excluded.extend(where_g[i_in])
-            if factored and k < n:
-                _qr_append(q, R, k, C[i_in])  # Householder update instead of a new QR
-            else:
-                factored = False
-    return ActiveSetResult(x, W, max_iter, False)
+    x, rows, sides, k, iterations, converged = active_set_kernel(
+        np.ascontiguousarray(H, dtype=float), np.asarray(g, dtype=float),
+        np.ascontiguousarray(C, dtype=float), G, slack, orig_a, nu, g_up, g_lo, x,
+        np.array([i for i, _ in W], dtype=np.int64), np.array([s for _, s in W], dtype=np.int64),
+        int(max_iter), row_scale, 1e-10,
+    )
+    return ActiveSetResult(x, _working_rows(rows, sides, k), int(iterations), bool(converged))
 
 
 def _factor(C: np.ndarray, W: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
@@ -496,7 +393,6 @@ def solve_rank_one_chain(
     """
     t, n = cs.shape
     m = C.shape[0]
-    y = np.zeros(n)
     candidates: list[tuple[int, int]] = [(int(i), 0) for i in np.flatnonzero(lower == upper)]
     if working_set:
         seen = {i for i, _ in candidates}
@@ -508,134 +404,44 @@ def solve_rank_one_chain(
                     candidates.append((i, side))
                     seen.add(i)
     W, _, _ = _factor_independent(C, candidates)
-    # The working rows, in the order of the factorisation A[:k]^T = Q1 R: constraint rows
-    # (index, side) and the rows of solved tasks (-1 - task, 0), never dropped.
-    rows: list[tuple[int, int]] = list(W)
-    A = np.empty((n, n))
-    if rows:
-        A[: len(rows)] = C[[i for i, _ in rows]]
-        q, r = _qr_of(A, len(rows))
-    else:
-        q = r = np.zeros((n, 0))
-    # One-sided form of the finite bounds for the ratio test: G y <= h, row g of G is
-    # sign_g * C[orig_g].
     G, slack, orig, nu, where_g = _one_sided(C, lower, upper, cache)
-    excluded: list[int] = [g for i, _ in rows for g in where_g.get(i, ())]
-    ratio = np.empty(len(orig))
-    iterations = [0] * t
-    solved = [False] * t
-    start = np.zeros(t)
-    converged = True
+    orig_a, g_up, g_lo = _one_sided_index(m, orig, where_g, nu, cache)
     row_scale = 1e-12 * float(np.abs(C).max(initial=0.0)) * n
-    c_norm2 = np.einsum("ij,ij->i", cs, cs).tolist()
-    c_inf = np.abs(cs).max(axis=1, initial=0.0).tolist()
-    rs_l = np.asarray(rs, dtype=float).tolist()
-    for j in range(t):
-        k = len(rows)
-        # ---- the previous task's row joins the working set for good
-        if j and pins[j - 1]:
-            c_prev = cs[j - 1]
-            if k == n:
-                w1 = q.T @ c_prev
-                dependent = True
-            elif k:
-                w1 = q.T @ c_prev
-                pc = c_prev - q @ w1
-                dependent = float(pc @ pc) <= 1e-18 * c_norm2[j - 1]
-            else:
-                dependent = False
-            if dependent:
-                # Swap out the constraint row with the largest coefficient in c_prev's
-                # expansion: the span (hence point and null space) stays the same.
-                coef = lapack.dtrtrs(r, w1, lower=0)[0].tolist()
-                best, best_val = -1, 0.0
-                for kk, (_, side) in enumerate(rows):
-                    if side and abs(coef[kk]) > best_val:
-                        best, best_val = kk, abs(coef[kk])
-                if best >= 0 and best_val > 1e-9 * max(map(abs, coef)):
-                    i_out = rows.pop(best)[0]
-                    for g in where_g.get(i_out, ()):
-                        excluded.remove(g)
-                    A[best : k - 1] = A[best + 1 : k]
-                    k -= 1
-                    dependent = False
-            if not dependent:
-                A[k] = c_prev
-                rows.append((-1 - (j - 1), 0))
-                k += 1
-                q, r = _qr_of(A, k)
-        c = cs[j]
-        r_j = rs_l[j]
-        res = float(c @ y) + r_j
-        start[j] = res
-        if not free[j] or abs(res) <= skip_tol or c_norm2[j] == 0.0:
-            continue
-        solved[j] = True
-        zero_tol = 1e-18 * c_norm2[j]
-        for it in range(max_iter):
-            if k:
-                w1 = q.T @ c
-                pc = c - q @ w1
-            else:
-                pc = c
-            pc2 = float(pc @ pc)
-            if pc2 <= zero_tol:
-                if not k:
-                    break
-                # c is pinned by the working rows: multipliers 2 res c + A^T mu = 0.
-                mu = lapack.dtrtrs(r, (-2.0 * res) * w1, lower=0)[0].tolist()
-                worst, worst_val = -1, -1e-10 * (1.0 + 2.0 * abs(res) * c_inf[j])
-                for kk, (_, side) in enumerate(rows):
-                    if side and side * mu[kk] < worst_val:
-                        worst, worst_val = kk, side * mu[kk]
-                if worst < 0:
-                    break
-                i_out = rows.pop(worst)[0]
-                for g in where_g.get(i_out, ()):
-                    excluded.remove(g)
-                A[worst : k - 1] = A[worst + 1 : k]
-                k -= 1
-                if k:
-                    q, r = _qr_of(A, k)
-                continue
-            # Step to the zero of the residual on the face, unless a bound blocks it first.
-            p = pc * (-res / pc2)
-            Gp = G @ p
-            if excluded:
-                Gp[excluded] = 0.0
-            ratio.fill(np.inf)
-            np.divide(slack, Gp, out=ratio, where=Gp > row_scale * abs(res) / math.sqrt(pc2))
-            g_block = int(ratio.argmin()) if ratio.size else -1
-            alpha = 1.0
-            if g_block >= 0 and ratio[g_block] < 1.0:
-                alpha = max(float(ratio[g_block]), 0.0)
-            else:
-                g_block = -1
-            y += alpha * p
-            slack -= alpha * Gp
-            res = float(c @ y) + r_j
-            if g_block < 0:
-                iterations[j] = it + 1
-                break
-            i_in = orig[g_block]
-            A[k] = C[i_in]
-            rows.append((i_in, 1 if g_block < nu else -1))
-            excluded.extend(where_g[i_in])
-            k += 1
-            q, r = _qr_of(A, k)
-        else:
-            converged = False
-            iterations[j] = max_iter
-            continue
-        if not iterations[j]:
-            iterations[j] = it + 1
-    W_final = [(i, side) for i, side in rows if i >= 0]
-    return ChainResult(y, W_final, iterations, solved, start, converged)
+    y, rows, sides, k, iterations, solved, start, converged = chain_kernel(
+        np.ascontiguousarray(cs, dtype=float), np.asarray(rs, dtype=float),
+        np.ascontiguousarray(C, dtype=float), G, slack, orig_a, nu, g_up, g_lo,
+        np.asarray(free, dtype=np.bool_), np.asarray(pins, dtype=np.bool_),
+        np.array([i for i, _ in W], dtype=np.int64), np.array([s for _, s in W], dtype=np.int64),
+        float(skip_tol), int(max_iter), row_scale,
+    )
+    return ChainResult(y, _working_rows(rows, sides, k), iterations.tolist(), solved.tolist(),
+                       start, bool(converged))
 
 
-def _qr_of(A: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Q1 (n x k) and R (upper part of the k x k block) of A[:k]^T = Q1 R."""
-    qr, tau, _, _ = lapack.dgeqrf(A[:k].T)
-    q, _, _ = lapack.dorgqr(qr, tau)
-    return q, qr
+def _working_rows(rows: np.ndarray, sides: np.ndarray, k: int) -> list[tuple[int, int]]:
+    """A kernel's working set as (constraint row, side) pairs (task rows, < 0, left out)."""
+    return [(i, side) for i, side in zip(rows[:k].tolist(), sides[:k].tolist(), strict=True)
+            if i >= 0]
 
+
+def _one_sided_index(
+    m: int, orig: list[int], where: dict[int, list[int]], nu: int, cache: dict | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``orig`` as an array and, per row of C, its upper-bound and lower-bound row of G
+    (-1 if that bound is infinite): the index form of :func:`_one_sided`'s ``where`` that
+    :func:`controllers.active_set_kernels.chain_kernel` takes (cached with it)."""
+    key = ("index", id(where))
+    entry = None if cache is None else cache.get(key)
+    if entry is None or entry[0] is not where:
+        g_up = np.full(m, -1, dtype=np.int64)
+        g_lo = np.full(m, -1, dtype=np.int64)
+        for i, gs in where.items():
+            for g in gs:
+                if g < nu:
+                    g_up[i] = g
+                else:
+                    g_lo[i] = g
+        entry = (where, np.array(orig, dtype=np.int64), g_up, g_lo)
+        if cache is not None:
+            cache[key] = entry
+    return entry[1], entry[2], entry[3]
