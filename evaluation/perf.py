@@ -177,7 +177,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
                        description=run_mpc.__doc__)
     r.add_argument("--states", type=int, default=1000, help="random states (default 1000)")
     r.add_argument("--cvxpy-states", type=int, default=100,
-                   help="of which solved by the cvxpy baseline too (default 100)")
+                   help="of which solved by the cvxpy baseline too (default 100; 0: none)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--json", action="store_true", help="print the rows as JSON")
     r.set_defaults(func=run_mpc)

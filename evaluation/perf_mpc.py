@@ -166,6 +166,8 @@ def run_mpc_benchmark(n_states: int = 1000, n_cvxpy: int = 100, seed: int = 0,
         if progress:
             print(f"  lexbus {name:12s} median {np.median(ms):8.3f} ms  "
                   f"p99 {np.percentile(ms, 99):8.3f} ms  statuses {sorted(statuses)}")
+    if n_cvxpy <= 0:
+        return rows
     try:
         import cvxpy  # noqa: F401
     except ImportError:
