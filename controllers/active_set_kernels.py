@@ -12,7 +12,9 @@ The algorithm, working-set rules and tolerances are
 exactly those documented in :mod:`controllers.active_set`; only the
 factorisation differs in form: the full Q of A_W^T = Q [R; 0] is kept and updated by one
 Householder reflection per added row and by Givens rotations when a row leaves (O(n^2)
-each instead of a new factorisation).
+each instead of a new factorisation), and projections are repeated when they cancel (see
+:func:`_project`). Floating-point errors follow NumPy (``error_model="numpy"``: inf/nan,
+never an exception); the callers check every result for finiteness and feasibility.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _qr_append(Q: np.ndarray, R: np.ndarray, k: int, a: np.ndarray) -> None:
     """Update A^T = Q [R; 0] (Q n x n orthogonal, R[:k, :k]) in place for a new row a of A.
 
@@ -64,7 +66,7 @@ def _qr_append(Q: np.ndarray, R: np.ndarray, k: int, a: np.ndarray) -> None:
     R[k, k] = alpha
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _qr_rebuild(A: np.ndarray, k: int, Q: np.ndarray, R: np.ndarray) -> None:
     """Q (n x n) and R (k x k) of A[:k]^T = Q [R; 0] from scratch, one row at a time."""
     n = Q.shape[0]
@@ -75,7 +77,7 @@ def _qr_rebuild(A: np.ndarray, k: int, Q: np.ndarray, R: np.ndarray) -> None:
         _qr_append(Q, R, kk, A[kk])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _qr_delete(Q: np.ndarray, R: np.ndarray, k: int, pos: int) -> None:
     """Update A^T = Q [R; 0] in place when row ``pos`` of A (column pos of A^T) leaves.
 
@@ -107,7 +109,7 @@ def _qr_delete(Q: np.ndarray, R: np.ndarray, k: int, pos: int) -> None:
             Q[i, j + 1] = -sg * x + cg * z
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _back_substitute(r: np.ndarray, k: int, b: np.ndarray) -> np.ndarray:
     """x with R[:k, :k] x = b (R upper triangular)."""
     x = np.empty(k)
@@ -119,26 +121,41 @@ def _back_substitute(r: np.ndarray, k: int, b: np.ndarray) -> np.ndarray:
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _project(q: np.ndarray, k: int, c: np.ndarray, w1: np.ndarray, pc: np.ndarray) -> float:
-    """w1 = Q1^T c, pc = c - Q1 w1 (the part of c off the working rows' span); returns |pc|^2."""
+    """w1 = Q1^T c, pc = c - Q1 w1 (the part of c off the working rows' span); returns |pc|^2.
+
+    Projected twice when |pc| < |c| / 2 (Daniel-Gragg-Kaufman-Stewart reorthogonalisation):
+    one pass leaves pc with a component of ~eps |c| in the span, and when |pc| is ~1e-9 |c|
+    (a task nearly pinned by the working rows) the step pc |res| / |pc|^2 then moves the
+    working rows by ~1e-7 of its length -- enough for a row in their span to pass the ratio
+    test's round-off threshold and enter the working set as a dependent row (a zero pivot).
+    """
     n = c.size
-    for j in range(k):
-        s = 0.0
-        for i in range(n):
-            s += q[i, j] * c[i]
-        w1[j] = s
-    pc2 = 0.0
+    cn2 = 0.0
     for i in range(n):
-        s = c[i]
+        pc[i] = c[i]
+        cn2 += c[i] * c[i]
+    for j in range(k):
+        w1[j] = 0.0
+    pc2 = cn2
+    for _ in range(2):
         for j in range(k):
-            s -= q[i, j] * w1[j]
-        pc[i] = s
-        pc2 += s * s
+            s = 0.0
+            for i in range(n):
+                s += q[i, j] * pc[i]
+            w1[j] += s
+            for i in range(n):
+                pc[i] -= q[i, j] * s
+        pc2 = 0.0
+        for i in range(n):
+            pc2 += pc[i] * pc[i]
+        if pc2 >= 0.25 * cn2:
+            break
     return pc2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _drop_row(A: np.ndarray, rows: np.ndarray, sides: np.ndarray, k: int, pos: int,
               g_up: np.ndarray, g_lo: np.ndarray, excluded: np.ndarray) -> int:
     """Remove working row ``pos`` (a constraint row: its one-sided rows rejoin the ratio
@@ -155,7 +172,7 @@ def _drop_row(A: np.ndarray, rows: np.ndarray, sides: np.ndarray, k: int, pos: i
     return k - 1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def chain_kernel(
     cs: np.ndarray,
     rs: np.ndarray,
@@ -343,7 +360,7 @@ def chain_kernel(
     return y, rows, sides, k, iterations, solved, start, converged
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _psd_solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     """A solution of M x = b for symmetric PSD M with b in range(M), by Cholesky with
     diagonal pivoting (LAPACK ``dpstrf``'s rule: stop when the largest remaining diagonal of
@@ -400,7 +417,7 @@ def _psd_solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def active_set_kernel(
     H: np.ndarray,
     g: np.ndarray,

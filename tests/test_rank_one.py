@@ -9,6 +9,8 @@ constraints with the tasks above fixed -- two LPs, solved by HiGHS (scipy.optimi
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -158,15 +160,11 @@ def chain_flags(cs: np.ndarray) -> tuple[list[bool], list[bool]]:
     return free, pins
 
 
-@RANDOM
-@given(seed=SEEDS)
-def test_chain_task_values_are_the_clipped_targets(seed: int) -> None:
-    n, C, lower, upper, cs, rs = random_chain(seed)
-    free, pins = chain_flags(cs)
-    res = solve_rank_one_chain(cs, rs, C, lower, upper, free, pins, max_iter=300)
-    assert res.converged
-    assert max_violation(C, lower, upper, res.y) <= 1e-9
-    vals = cs @ res.y
+def assert_clipped_targets(cs, rs, C, lower, upper, y) -> None:
+    """y is feasible and each task's value c_j^T y is its target -r_j clipped to the range
+    that the polyhedron and the tasks above (at their values) leave (the LP oracle)."""
+    assert max_violation(C, lower, upper, y) <= 1e-9
+    vals = cs @ y
     for j in range(cs.shape[0]):
         lo, hi, tol = lp_range(cs[j], C, lower, upper, cs[:j], vals[:j])
         expected = min(max(-rs[j], lo), hi)
@@ -179,6 +177,16 @@ def test_chain_task_values_are_the_clipped_targets(seed: int) -> None:
         ):
             break
         assert vals[j] == pytest.approx(expected, abs=1e-6 * (1.0 + abs(expected)))
+
+
+@RANDOM
+@given(seed=SEEDS)
+def test_chain_task_values_are_the_clipped_targets(seed: int) -> None:
+    n, C, lower, upper, cs, rs = random_chain(seed)
+    free, pins = chain_flags(cs)
+    res = solve_rank_one_chain(cs, rs, C, lower, upper, free, pins, max_iter=300)
+    assert res.converged
+    assert_clipped_targets(cs, rs, C, lower, upper, res.y)
 
 
 @RANDOM
@@ -226,3 +234,16 @@ def test_chain_warm_working_set_gives_the_same_point() -> None:
     warm = solve_rank_one_chain(cs, rs, C, lower, upper, free, pins, cold.working_set)
     np.testing.assert_allclose(cs @ warm.y, cs @ cold.y, atol=1e-9)
     assert rng is not None
+
+
+def test_chain_with_a_nearly_pinned_task_stays_finite_and_feasible() -> None:
+    """A chain recorded in the benchmark (LexP (10) of a bus at rest before an obstacle):
+    one task's row lies within ~1e-9 of the working rows' span. With a single projection the
+    step kept a component of ~1e-7 of its length in that span, a row of the span passed the
+    ratio test and entered the working set as a dependent row, and the zero pivot raised
+    ZeroDivisionError in the compiled kernel. The result must be the lexicographic optimum."""
+    d = np.load(Path(__file__).parent / "data" / "chain_near_pinned_task.npz")
+    res = solve_rank_one_chain(d["cs"], d["rs"], d["C"], d["lower"], d["upper"], d["free"],
+                               d["pins"])
+    assert res.converged and np.all(np.isfinite(res.y))
+    assert_clipped_targets(d["cs"], d["rs"], d["C"], d["lower"], d["upper"], res.y)
