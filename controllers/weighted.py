@@ -53,44 +53,57 @@ is not universal: at a few closed-loop states (e.g. v_0 = 2 m/s, 2 m from a stop
 interval 0.5 s) the minimiser at alpha' = 1e5..1e6 differs from the one at alpha >= 1e7
 (0.32 m/s^2, Clarabel on (11) agrees); such plans are ``"inaccurate"``.
 
-proxsuite and the active-set warm start
----------------------------------------
-One proxsuite ``dense.QP`` per interval grid (and env limits) is built once (all bounds as
-general rows, so that every multiplier can be warm-started); per call only g, b, l, u are
-updated. All of them are affine in theta = (v_0, a_0, v_des, x_obs,1..K, 1) (a missing obstacle
-is a bound no plan can reach), so they come from one precomputed matrix-vector product.
-proxsuite's augmented-Lagrangian iterations cost ~40-60 us each here with the primal-dual
-factorisation (``DenseBackend.PrimalDualLDLT``; the automatic choice, the primal one, costs ~3x
-more on these problems) and a cold solve takes 30-100 of them (1-5 ms) on random states but
-10^3-10^4 (0.1-1.5 s, for eps_abs = 1e-8) on the states a closed loop visits most (at rest at
-a stop line, creeping to it: degenerate speed rows, multipliers ~2e5), far above the 0.2 ms
-target, so the warm start carries the active
-set: after each solve, the optimal active set (rows with nonzero multipliers, made linearly
-independent by Gram-Schmidt) defines a *critical region*: the KKT solution of that active set as
-an affine map of theta, and the inequalities (every row's slack >= 0, multiplier signs) under
-which it is optimal. Up to ``max_regions`` regions are cached per grid (least recently used
-evicted) and checked all at once (one float32 matrix-vector product, confirmed in float64). A
-region that contains theta gives the exact primal-dual solution, passed to proxsuite as its
-WARM_START (x, y, z) guess, which proxsuite confirms in 0 iterations; the plan is that exact
-solution. When no region contains theta, proxsuite starts from the least violated region's
-solution, then cold, each with a bounded budget (``max_iter`` x ``max_iter_in``, <= 200
-iterations); each result is verified here: the KKT system of the active set its multipliers
-indicate must reproduce it to 1e-9 and meet every optimality condition. Otherwise the result is
-polished exactly by the primal active-set method of :mod:`controllers.active_set`
-(:mod:`controllers.weighted_polish`: projection onto the hinted hard rows, an elastic variable
-for what remains, so any iterate is a valid start), whose working set defines the region that
-is cached. Only when that fails without proving the hard set infeasible does proxsuite continue
-from its previous result with ``long_max_iter`` x ``long_max_iter_in`` iterations, and its
-result is checked as before (KKT system to ``feasibility_tol``, or stationarity and
-complementarity residuals directly). proxsuite's own status is never trusted and its
-infeasibility detection is switched off (it flags feasible problems of this family).
+proxsuite, and the critical regions on top of it
+-------------------------------------------------
+proxsuite is the solver of (11): every plan that is not a region hit (below) is proxsuite's,
+verified (and, if need be, finished exactly) here. One proxsuite ``dense.QP`` per interval grid
+(and env limits) is built once (all bounds as general rows, so that every multiplier can be
+warm-started); per solve only g, b, l, u are updated. All of them are affine in theta = (v_0,
+a_0, v_des, x_obs,1..K, 1) (a missing obstacle is a bound no plan can reach), so they come from
+one precomputed matrix-vector product. proxsuite's augmented-Lagrangian iterations cost ~40-60 us
+each here with the primal-dual factorisation (``DenseBackend.PrimalDualLDLT``; the automatic
+choice, the primal one, costs ~3x more on these problems) and a cold solve takes 30-100 of them
+(1-5 ms) on random states but 10^3-10^4 (0.1-1.5 s, for eps_abs = 1e-8) on the states a closed
+loop visits most (at rest at a stop line, creeping to it: degenerate speed rows, multipliers
+~2e5), far above the 0.2 ms target.
 
-Measured on this 2-core machine (loaded by other jobs): in closed loop (``evaluation.benchmark``
-paper, sudden-obstacle, red-light suites, 6 episodes each) the p99 of the decision time went
-from 60-170 ms to 4.5-14 ms (median ~0.1 ms; most decisions follow the previous plan, about
-two thirds of the plans are region hits, ~0.3 ms, the others proxsuite + polish, median ~3 ms,
-the first plan on a new grid ~10-15 ms); see ``python -m evaluation.perf mpc`` for random
-states.
+So the solves are remembered as an exact explicit-MPC layer: after each solve, the optimal
+active set (rows with nonzero multipliers, made linearly independent as by Gram-Schmidt)
+defines a *critical region*: the KKT solution of that active set as an affine map of theta
+(primal and multipliers), and the inequalities under which it is the minimiser: every finite
+bound of every row met (hard and soft rows alike; the equality v_K = 0 too, which the KKT
+system imposes up to round-off) and every active multiplier of the right sign. Stationarity
+and complementarity hold by construction of the map (inactive rows carry no multiplier), and
+the QP is strictly convex, so at a theta where all of those inequalities hold to
+``region_tol`` the map's value is the minimiser itself: such a *region hit* returns it without
+calling any solver (a proxsuite solve warm-started there used to confirm it in 0 iterations,
+~0.1 ms; the regions' rows already check everything that confirmation and the hard-constraint
+check covered, the latter to 1e-5 where the rows hold to 1e-9). A hit's status is the region's
+certificate (above): ``"optimal"`` or ``"inaccurate"``. Up to ``max_regions`` regions are cached
+per grid (least recently used evicted); one scan of all of them picks the least violated
+region, whose full check decides (:class:`_Regions`).
+
+When no region contains theta, proxsuite's vectors are updated and it starts from the least
+violated region's primal-dual solution, then cold, each with a bounded budget (``max_iter`` x
+``max_iter_in``, <= 200 iterations); each result is verified here: the KKT system of the
+active set its multipliers indicate must reproduce it to 1e-9 and meet every optimality
+condition (its region is cached). Otherwise the result is polished exactly by the primal
+active-set method of :mod:`controllers.active_set` (:mod:`controllers.weighted_polish`:
+projection onto the hinted hard rows, an elastic variable for what remains, so any iterate is a
+valid start), whose working set defines the region that is cached. Only when that fails without
+proving the hard set infeasible does proxsuite continue from its previous result with
+``long_max_iter`` x ``long_max_iter_in`` iterations, and its result is checked as before (KKT
+system to ``feasibility_tol``, or stationarity and complementarity residuals directly).
+proxsuite's own status is never trusted and its infeasibility detection is switched off (it
+flags feasible problems of this family).
+
+Measured on this 2-core machine (shared with other jobs): ``python -m evaluation.perf mpc``
+(1000 random states, ~94 % region hits) median 0.33 -> 0.07-0.09 ms per plan (a hit ~0.05-0.1
+ms, of which the region scan ~25 us); the misses (~6 %: proxsuite from the nearest region,
+~2 ms, or proxsuite + polish, ~4 ms) make the p99, 4-5 ms. In closed loop
+(``evaluation.benchmark`` paper, sudden-obstacle, red-light suites, 6 episodes each) the
+decision time has median 0.13-0.16 ms (most decisions follow the previous plan) and p99 5-6 ms
+(misses, the first plan on a new grid).
 
 Failures
 --------
@@ -179,32 +192,53 @@ class WeightedSettings:
 
 
 class _Regions:
-    """Critical regions of one QP: affine solution maps and the inequalities where they hold."""
+    """Critical regions of one QP: affine solution maps and the inequalities where they hold.
+
+    Region r holds for theta when ``W[r] @ theta >= -tol`` (every row). ``find`` picks one
+    candidate by a scan of all regions and decides by the check of that candidate alone. The
+    scan skips the rows that do not depend on theta (theta's last entry is 1: the rows of the
+    active set, which vanish, the zero padding and constant rows are folded into one constant
+    per region), so it holds only the theta-dependent rows, about half of them, transposed
+    (one contiguous pass; float64, so that the scan's minima are the checks' own values up
+    to round-off and the least violated region is the one picked).
+    """
+
+    #: |coefficient| (per unit of theta) below which a row counts as constant for the scan.
+    _CONST = 1e-12
 
     def __init__(self, capacity: int, n_check: int, nz: int, ndual: int, p: int) -> None:
         self.capacity = capacity
         self.n_check = n_check
+        self.p = p
         self.count = 0
-        self.W = np.zeros((capacity * n_check, p))  # stacked checks, W_r theta >= 0 inside
-        self.W32 = np.zeros((capacity * n_check, p), dtype=np.float32)
+        self.W = np.zeros((capacity, n_check, p))  # checks, W[r] theta >= 0 inside
         self.X = np.zeros((capacity, nz, p))
         self.Y = np.zeros((capacity, ndual, p))
         self.certified = np.zeros(capacity, dtype=bool)
         self.last_hit = np.zeros(capacity, dtype=np.int64)
         self.clock = 0
+        # The scan: theta-dependent rows of every region, transposed, regions in order, in a
+        # buffer allocated once (columns [starts[r], starts[r] + sizes[r]) are region r's);
+        # and the minimum of each region's constant rows.
+        self._buf = np.zeros((p, max(capacity * n_check, 1)))
+        self._sizes = np.zeros(capacity, dtype=np.intp)
+        self._starts = np.zeros(0, dtype=np.intp)
+        self._scan_t = self._buf[:, :0]
+        self._const_min = np.zeros(capacity)
 
     def find(self, theta: np.ndarray, tol: float) -> tuple[int, bool]:
         """The region containing theta (or the least violated one) and whether it contains it.
 
-        A float32 pass over all regions picks the least violated one, whose float64 check
-        decides (the stack is memory-bound: halving its bytes halves the time).
+        One pass over all regions' theta-dependent rows picks the least violated region,
+        whose check of all its rows decides.
         """
         if self.count == 0:
             return -1, False
-        m = self.n_check
-        vals = self.W32[: self.count * m] @ theta.astype(np.float32)
-        r = int(vals.reshape(self.count, m).min(axis=1).argmax())
-        inside = float((self.W[r * m : (r + 1) * m] @ theta).min()) >= -tol
+        vals = theta @ self._scan_t
+        mins = np.minimum.reduceat(vals, self._starts)
+        np.minimum(mins, self._const_min[: self.count], out=mins)
+        r = int(mins.argmax())
+        inside = float((self.W[r] @ theta).min()) >= -tol
         if inside:
             self.clock += 1
             self.last_hit[r] = self.clock
@@ -218,16 +252,31 @@ class _Regions:
             self.count += 1
         else:
             r = int(self.last_hit.argmin())  # least recently used
-        m = self.n_check
-        block = self.W[r * m : (r + 1) * m]
+        block = self.W[r]
         block[:] = 0.0
         block[: len(W)] = W
-        self.W32[r * m : (r + 1) * m] = block
         self.X[r] = X
         self.Y[r] = Y
         self.certified[r] = certified
         self.clock += 1
         self.last_hit[r] = self.clock
+        # Scan rows: the theta-dependent ones; the others (zero padding included) are constant.
+        varies = np.abs(block[:, :-1]).max(axis=1) > self._CONST
+        rows = block[varies]
+        if len(rows) == 0:  # a row that never binds keeps the region's segment non-empty
+            rows = np.zeros((1, self.p))
+            rows[0, -1] = np.inf
+        self._const_min[r] = np.min(block[~varies, -1], initial=np.inf)
+        sizes = self._sizes
+        start = int(sizes[:r].sum())
+        end, total = start + int(sizes[r]), int(sizes[: self.count].sum())
+        shift = len(rows) - int(sizes[r])
+        if shift and end < total:  # move the later regions' rows (numpy handles the overlap)
+            self._buf[:, end + shift : total + shift] = self._buf[:, end:total]
+        self._buf[:, start : start + len(rows)] = rows.T
+        sizes[r] = len(rows)
+        self._starts = np.concatenate([[0], np.cumsum(sizes[: self.count - 1])]).astype(np.intp)
+        self._scan_t = self._buf[:, : total + shift]
 
 
 class _WeightedQP:
@@ -365,6 +414,7 @@ class _WeightedQP:
         self.hard = np.isin(self.kinds, ("speed", "accel", "slack", "jerk"))
         self.hard_idx = np.flatnonzero(self.hard)
         self.C_hard = np.vstack([self.A, self.C[self.hard_idx]])
+        self.row_norms = np.sqrt(np.einsum("ij,ij->i", self.C, self.C))
         Lm, Um = np.array(lrow), np.array(urow)
         self.lfin, self.ufin = np.array(lfin), np.array(ufin)
         self.Lm, self.Um = Lm, Um
@@ -404,7 +454,7 @@ class _WeightedQP:
         qs.initial_guess = _PQP.InitialGuess.NO_INITIAL_GUESS
         self.qp = qp
         self.initialised = False
-        n_check = int(self.lfin.sum() + self.ufin.sum()) + nz + 1
+        n_check = int(self.lfin.sum() + self.ufin.sum()) + 2 + nz + 1
         self.regions = _Regions(s.max_regions, n_check, nz, 1 + m_in, p)
         self.zscale = 1.0 + 2.0 * max(self.alpha_s, self.beta_s)
         obstacle_rows = np.flatnonzero(self.kinds == "obstacle")
@@ -432,10 +482,19 @@ class _WeightedQP:
         status: ``"optimal"`` (KKT point verified here, active set certified for (11)),
         ``"inaccurate"`` (hard constraints met, optimality not verified or not certified) or
         ``"failed"`` (z is None: no finite point meeting the hard constraints).
-        source: ``"region"`` (theta in a cached critical region: exact warm start), ``"near"``
-        (warm start from the least violated region), ``"cold"``, ``"polish"`` (a truncated
-        proxsuite solve finished by the active-set method) or ``"long"``.
+        source: ``"region"`` (theta in a cached critical region: its exact KKT solution, no
+        solver call), ``"near"`` (proxsuite warm-started from the least violated region),
+        ``"cold"``, ``"polish"`` (a truncated proxsuite solve finished by the active-set method)
+        or ``"long"``.
         """
+        regions = self.regions
+        r, inside = regions.find(th, self.settings.region_tol)
+        if inside:
+            # The region's affine map is the exact KKT solution of its active set and all its
+            # inequalities hold at theta: the minimiser (module docstring). No solver call.
+            return (regions.X[r] @ th, "optimal" if regions.certified[r] else "inaccurate",
+                    "region")
+        # A miss: proxsuite solves (11); its vectors are brought up to date only here.
         g, b, l, u = self.vectors(th)
         qp = self.qp
         if not self.initialised:
@@ -443,17 +502,6 @@ class _WeightedQP:
             self.initialised = True
         else:
             qp.update(g=g, b=b, l=l, u=u, update_preconditioner=False)
-        r, inside = self.regions.find(th, self.settings.region_tol)
-        if inside:
-            # The region's KKT solution is exact; proxsuite confirms it (0 iterations).
-            x0 = self.regions.X[r] @ th
-            yz = self.regions.Y[r] @ th
-            qp.settings.initial_guess = _PQP.InitialGuess.WARM_START
-            qp.solve(x0, yz[:1], yz[1:])
-            z = qp.results.x
-            if np.max(np.abs(z - x0)) <= 1e-6 and self._feasible(z, b, l, u):
-                status = "optimal" if self.regions.certified[r] else "inaccurate"
-                return x0, status, "region"
         best: np.ndarray | None = None
         infeasible = False
         attempts = ("near", "cold", "long") if r >= 0 else ("cold", "long")
@@ -584,18 +632,23 @@ class _WeightedQP:
         tol = self.settings.feasibility_tol if slack_tol is None else slack_tol
         return self._region(cand[order], upper[order], th, z, slack_tol=tol)
 
-    def _region(self, cand: np.ndarray, upper: np.ndarray, th: np.ndarray, z: np.ndarray,
-                slack_tol: float) -> tuple[np.ndarray | None, bool]:
-        """The exact KKT solution of an active set at theta, verified, and its certificate.
+    def _independent(self, cand: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rows of cand (in order) that Gram-Schmidt keeps after the equality.
 
-        cand, upper: candidate active rows of C (in order of preference) and their sides
-        (True: upper bound); a linearly independent subset, with the equality, is the active
-        set. Returns (exact solution or None, certified) as :meth:`_add_region`; the region is
-        cached when its inequalities hold to 1e-7 at theta. slack_tol: the inactive rows'
-        slacks accepted at theta (m, m/s, m/s^2).
+        A row is kept when its component orthogonal to the equality and the rows kept before
+        it exceeds 1e-9 of its norm; at most nz - 1 rows. Usually every candidate is kept:
+        then the diagonal of one QR factorisation of the first nz - 1 candidates (the norms
+        of those components) shows it, and the row-by-row Gram-Schmidt runs only otherwise.
         """
-        nz, p = self.nz, self.p
-        # Linearly independent active rows (the equality first), by Gram-Schmidt.
+        nz = self.nz
+        k = min(len(cand), nz - 1)
+        if k:
+            M = np.empty((nz, k + 1))
+            M[:, 0] = self.A[0]
+            M[:, 1:] = self.C[cand[:k]].T
+            d = np.abs(np.diagonal(np.linalg.qr(M, mode="r")))[1:]
+            if np.all(d > 1e-9 * self.row_norms[cand[:k]]):
+                return cand[:k], upper[:k]
         Qb = np.zeros((nz, nz))
         Qb[0] = self.A[0] / np.linalg.norm(self.A[0])
         nb = 1
@@ -611,8 +664,22 @@ class _WeightedQP:
                 nb += 1
                 rows.append(int(i))
                 sides.append(bool(up))
-        rows_a = np.array(rows, dtype=int)
-        sides_a = np.array(sides, dtype=bool)
+        return np.array(rows, dtype=int), np.array(sides, dtype=bool)
+
+    def _region(self, cand: np.ndarray, upper: np.ndarray, th: np.ndarray, z: np.ndarray,
+                slack_tol: float) -> tuple[np.ndarray | None, bool]:
+        """The exact KKT solution of an active set at theta, verified, and its certificate.
+
+        cand, upper: candidate active rows of C (in order of preference) and their sides
+        (True: upper bound); a linearly independent subset, with the equality, is the active
+        set. Returns (exact solution or None, certified) as :meth:`_add_region`; the region is
+        cached when its inequalities hold to 1e-7 at theta. slack_tol: the inactive rows'
+        slacks accepted at theta (m, m/s, m/s^2).
+        """
+        nz, p = self.nz, self.p
+        rows_a, sides_a = self._independent(np.asarray(cand, dtype=int),
+                                            np.asarray(upper, dtype=bool))
+        rows = rows_a.tolist()
         E = np.vstack([self.A, self.C[rows_a]]) if rows else self.A
         rhs = np.vstack([self.B, np.where(sides_a[:, None], self.Um[rows_a], self.Lm[rows_a])])
         ne = E.shape[0]
@@ -633,11 +700,14 @@ class _WeightedQP:
         Xmap, Lam = S[:nz, :p], S[nz:, :p]
         dX, dLam = S[:nz, p], S[nz:, p]
         sign = np.where(sides_a, 1.0, -1.0)
-        # The region: inactive slacks >= 0 (all finite sides), multiplier signs.
+        # The region: every finite side's slack >= 0, the equality, the multiplier signs.
         CX = self.C @ Xmap
+        eq = self.A @ Xmap - self.B  # zero up to round-off: the KKT system imposes v_K = 0
         W = np.vstack([
             CX[self.lfin] - self.Lm[self.lfin],
             self.Um[self.ufin] - CX[self.ufin],
+            eq,
+            -eq,
             (sign[:, None] * Lam[1:]) / self.zscale,
         ])
         Y = np.zeros((1 + self.m, p))
@@ -708,9 +778,10 @@ class WeightedMPC(ClosedLoopMPC):
             a dict or a ``(delay, offset)`` pair.
 
     Attributes:
-        stats: counts of plans by how they were obtained (``"region"``: exact warm start,
-            ``"near"`` / ``"cold"``: proxsuite alone, ``"polish"``: proxsuite then the
-            active-set polish, ``"long"``, ``"fallback"``; ``"inaccurate"``: not certified).
+        stats: counts of plans by how they were obtained (``"region"``: a cached critical
+            region's exact solution, no solver call, ``"near"`` / ``"cold"``: proxsuite alone,
+            ``"polish"``: proxsuite then the active-set polish, ``"long"``, ``"fallback"``;
+            ``"inaccurate"``: not certified).
     """
 
     _env_hint = "WeightedMPC(env=env)"

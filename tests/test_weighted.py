@@ -141,7 +141,8 @@ def test_infeasible_state_falls_back_to_least_violating_plan(mpc: WeightedMPC) -
 
 
 def test_solver_failure_gives_finite_fallback_plan(monkeypatch: pytest.MonkeyPatch) -> None:
-    mpc = WeightedMPC()
+    # No region cache: every plan is proxsuite's (a region hit calls no solver at all).
+    mpc = WeightedMPC(settings=WeightedSettings(max_regions=0))
     mpc.plan(11.11, 0.0, 11.11, 30.0)
     q = mpc._qp(None)
 
@@ -352,15 +353,20 @@ def test_slow_closed_loop_states_are_exact_minimisers(state: tuple) -> None:
     # no feasible point does better (Clarabel's is feasible to ~1e-9)
     z = _plan_z(q, plan)
     assert _objective(q, th, z) <= _objective(q, th, zc) + 1e-6 * (1.0 + abs(_objective(q, th, zc)))
-    # The active set found is cached: the same state again is a region hit, the same plan
-    # (the region's affine map reproduces the active-set point to round-off, ~1e-9).
-    # proxsuite's iterates differ between processes in the last bits (memory alignment; seen
-    # as -2.62993197278912 vs -2.6299319727891137 m/s^2 at (7.78, -3.7)), and whether the
-    # KKT map accepts that state's region at 1e-9 is decided on them: for that state the
-    # second call may take the polish again. Either way it must give the same plan.
+    # The active set found is cached (its region is valid to 1e-7 at its own theta): the same
+    # state again is a region hit, the same plan (the region's affine map reproduces the
+    # active-set point to round-off, ~1e-9). proxsuite's iterates differ between processes in
+    # the last bits (memory alignment; seen as -2.62993197278912 vs -2.6299319727891137 m/s^2
+    # at (7.78, -3.7)), and the basis the polish ends with, hence whether the KKT map meets
+    # its rows at theta within region_tol = 1e-9 (seen: -3.9e-10 or -1.4e-9 at (2.5064,
+    # -1.23)), is decided on them: then the second call takes the polish again. Either way
+    # it must give the same plan.
+    regions = q.regions
+    margins = [float((regions.W[r] @ th).min()) for r in range(regions.count)]
+    assert margins and max(margins) >= -1e-7
     hits = mpc.stats["region"]
     again = mpc.plan(v0, a0, vdes, obstacle, first_interval=first)
-    if a0 > -3.0:
+    if max(margins) >= -mpc.settings.region_tol:  # a region that holds at theta is found
         assert mpc.stats["region"] == hits + 1
     np.testing.assert_allclose(again.accel, plan.accel, atol=1e-7)
 
