@@ -102,7 +102,10 @@ def _pretrained(name: str) -> Callable[[Any], tuple[Any, Any]]:
             agent = load_pretrained(name)
         except (FileNotFoundError, KeyError, ValueError) as err:
             raise ControllerUnavailable(f"pretrained agent {name!r}: {err}") from err
-        return agent.wrap(env), agent
+        try:
+            return agent.wrap(env), agent
+        except ValueError as err:  # the env's observation lacks a field the agent reads
+            raise ControllerUnavailable(f"pretrained agent {name!r} on this env: {err}") from err
 
     return build
 

@@ -324,3 +324,22 @@ def test_pretrained_agents_load_and_act(name: str) -> None:
         obs, *_ = env.step(action)
     with pytest.raises(ValueError, match="unknown pretrained"):
         load_pretrained("dqn")
+
+
+def test_pretrained_agent_reads_bus_traffic_observations_by_field_name() -> None:
+    """BusTraffic-v0 appends a curvature preview to BusDecel-v0's fields: an agent trained on
+    BusDecel-v0 reads its features there by name (the benchmark's traffic suite)."""
+    agent = load_pretrained("imitation")
+    env = gym.make("BusTraffic-v0")
+    wrapped = agent.wrap(env)
+    obs, _ = wrapped.reset(seed=3)
+    fields = env.unwrapped.observation_fields
+    decel = gym.make("BusDecel-v0").unwrapped.observation_fields
+    assert len(fields) > len(decel)
+    action, _ = agent.predict(obs)
+    assert action.shape == (1,) and np.all(np.isfinite(action))
+    # The same features as from the BusDecel-v0 fields alone, picked by name.
+    sub = np.array([obs[list(fields).index(f)] for f in decel], dtype=np.float32)
+    base = agent.policy.feature_map.for_fields(decel)
+    np.testing.assert_array_equal(base(sub), agent.policy.feature_map(obs))
+    env.close()

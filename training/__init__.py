@@ -69,7 +69,15 @@ class LoadedAgent:
         """Nothing to forget (the policies are stateless)."""
 
     def wrap(self, env: Any) -> Any:
-        """``env`` inside the agent's shield, or ``env`` itself for an unshielded agent."""
+        """``env`` inside the agent's shield, or ``env`` itself for an unshielded agent.
+
+        The policy then reads its features from ``env``'s observation fields by name (an env
+        with more fields, such as BusTraffic-v0, works; ValueError if one it needs is missing).
+        """
+        fields = getattr(env.unwrapped, "observation_fields", None)
+        feature_map = getattr(self.policy, "feature_map", None)
+        if fields is not None and feature_map is not None:
+            self.policy.feature_map = feature_map.for_fields(fields)
         if self.shield_mode is None:
             return env
         from controllers.shield import MPCShield

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import gymnasium as gym
@@ -120,6 +120,14 @@ class FeatureMap:
         self._i = idx
         self.size = len(FEATURE_NAMES)
         self.names = FEATURE_NAMES
+
+    def for_fields(self, fields: Sequence[str]) -> FeatureMap:
+        """The same features read from observations with these fields (by name, in this order):
+        e.g. BusTraffic-v0's, which appends a curvature preview to BusDecel-v0's fields.
+        ValueError if a field the features need is missing."""
+        if tuple(fields) == self.config.fields:
+            return self
+        return FeatureMap(replace(self.config, fields=tuple(fields)))
 
     def __call__(self, obs: np.ndarray | Sequence[float]) -> np.ndarray:
         o = np.asarray(obs, dtype=np.float64)
