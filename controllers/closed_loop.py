@@ -254,6 +254,14 @@ class ClosedLoopMPC:
         curve = world.get("curvature")
         if curve is not None and not curve.admits(plan, elapsed, tol):
             return False
+        if world["lead"] is None:
+            # Static bounds only (the common case): the same checks in Python floats.
+            static = [(n, world[n]) for n in ("obstacle", "stop_line") if world[n] is not None]
+            planned = plan.obstacle.tolist()
+            if not static:
+                return all(math.isinf(o) for o in planned)
+            b = min(_finite(n, v) for n, v in static) + x
+            return all(abs(b - o) <= 100 * tol for o in planned)
         times = np.concatenate([[0.0], plan.times[1:] - elapsed])
         bound = (
             self.obstacle_bounds(times, world["obstacle"], world["stop_line"], world["lead"]) + x

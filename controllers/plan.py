@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from bisect import bisect_right
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +42,16 @@ class Plan:
     solve_time: float
     policy: str
     levels: dict[str, float] = field(default_factory=dict)
+    #: the profile as Python floats, for the scalar queries a closed loop makes every period
+    _floats: tuple[list[float], ...] | None = field(
+        default=None, init=False, repr=False, compare=False)
+
+    def _as_floats(self) -> tuple[list[float], ...]:
+        if self._floats is None:
+            t, a = self.times.tolist(), self.accel.tolist()
+            jerk = [(a[k + 1] - a[k]) / (t[k + 1] - t[k]) for k in range(len(t) - 1)]
+            self._floats = (t, a, self.speed.tolist(), self.position.tolist(), jerk)
+        return self._floats
 
     @property
     def jerk(self) -> np.ndarray:
@@ -51,9 +63,21 @@ class Plan:
         """True when the plan respects every obstacle bound (w = 0 up to round-off)."""
         return bool(np.all(self.collision_slack <= 1e-6))
 
-    def accel_at(self, t: float | np.ndarray) -> np.ndarray:
-        """Planned acceleration at time(s) t (s), 0 beyond the horizon."""
-        return np.interp(t, self.times, self.accel, right=0.0)
+    def accel_at(self, t: float | np.ndarray) -> np.ndarray | float:
+        """Planned acceleration at time(s) t (s), 0 beyond the horizon (a float for a float t:
+        ``np.interp``'s arithmetic in Python floats, ~10x cheaper for one value)."""
+        if not isinstance(t, float):
+            return np.interp(t, self.times, self.accel, right=0.0)
+        times, accel = self._as_floats()[:2]
+        if t > times[-1]:
+            return 0.0
+        if not t >= times[0]:
+            return accel[0] if t == t else math.nan
+        k = bisect_right(times, t) - 1
+        if k >= len(times) - 1:
+            return accel[-1]
+        slope = (accel[k + 1] - accel[k]) / (times[k + 1] - times[k])
+        return slope * (t - times[k]) + accel[k]
 
     def state_at(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exact planned (position, speed, accel) at time(s) t in [0, t_K] (m, m/s, m/s^2).
@@ -61,6 +85,14 @@ class Plan:
         Constant jerk on each interval, so position is cubic and speed quadratic in time.
         Beyond the horizon the plan stands still at its final position.
         """
+        if isinstance(t, float) and t == t:
+            times, accel, speed, position, jerks = self._as_floats()
+            tc = min(max(t, 0.0), times[-1])
+            k = min(max(bisect_right(times, tc) - 1, 0), len(times) - 2)
+            tau = tc - times[k]
+            j, a0, v0, x0 = jerks[k], accel[k], speed[k], position[k]
+            return (x0 + v0 * tau + 0.5 * a0 * tau**2 + j * tau**3 / 6.0,
+                    v0 + a0 * tau + 0.5 * j * tau**2, a0 + j * tau)
         t = np.clip(np.asarray(t, dtype=float), 0.0, self.times[-1])
         k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2)
         tau = t - self.times[k]

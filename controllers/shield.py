@@ -73,6 +73,7 @@ from controllers.closed_loop import ROUND_OFF_JERK
 from controllers.lexqp import Level, LexQP, LexSettings
 from controllers.motion import AffineMotion, time_to_grid_point
 from controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
+from controllers.shield_kernels import continuation_candidates
 
 MODES = ("project", "override")
 SAFETY_OPTIONS = ("hard", "last_resort", "off")
@@ -313,39 +314,11 @@ class ContinuationProblem:
         v_K = 0 restored by the closest change (in the Euclidean norm, within the acceleration
         bounds: water-filling) of the accelerations on a window of boundaries (the part of the
         plan still moving, the whole horizon, the next few boundaries). Columns of an (n, J)
-        array."""
-        n = self.n
-        c = self.eq_row
-        const = self.eq_v * v0 + self.eq_a * a0
-        lo, hi = self.cand_lo, self.cand_hi
-        nz = np.flatnonzero(np.abs(shifted) > 1e-12)
-        last = int(nz[-1]) if nz.size else 0
-        cols = []
-        delta = target - shifted[0]
-        for m in (1, 2):
-            if m >= n:
-                break
-            base = shifted.copy()
-            base[:m] += delta
-            np.clip(base, lo, hi, out=base)
-            base[0] = target
-            end = max(last, m)
-            for w0, w1 in ((m, end), (m, n - 1), (m, min(m + 2, n - 1)),
-                           (m, min(end + 2, n - 1))):
-                u = base.copy()
-                for _ in range(4):
-                    r = float(c @ u) + const
-                    if abs(r) <= 1e-13:
-                        break
-                    seg = u[w0:w1 + 1]
-                    free = seg > lo + 1e-12 if r > 0 else seg < hi - 1e-12
-                    s = float(c[w0:w1 + 1] @ free)
-                    if s <= 0.0:
-                        break
-                    seg -= (r / s) * free
-                    np.clip(seg, lo, hi, out=seg)
-                cols.append(u)
-        return np.array(cols).T if cols else np.zeros((n, 0))
+        array, computed by :func:`controllers.shield_kernels.continuation_candidates`."""
+        const = float(self.eq_v * v0 + self.eq_a * a0)
+        return continuation_candidates(np.ascontiguousarray(shifted, dtype=float), float(target),
+                                       self.eq_row, const, float(self.cand_lo),
+                                       float(self.cand_hi))
 
 
 @dataclass

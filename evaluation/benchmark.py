@@ -16,6 +16,7 @@ Output (``--out DIR``, default ``results/bench-<time>``): ``results.json`` (a li
 per (controller, suite), with the keys of DESIGN.md §3 "Benchmark output" and more, see
 :func:`evaluation.metrics.aggregate`), ``results.csv``, ``episodes.csv`` (one line per
 episode), ``table.md``, ``summary.md`` (per controller, means over the suites),
+``timing.csv`` (worker seconds and steps per controller and suite: where the time goes),
 ``command.txt`` and the figures of :mod:`evaluation.bench_plots`.
 """
 
@@ -253,6 +254,9 @@ class BenchmarkResult:
     unavailable: dict[str, str]
     seconds: float
     worker_seconds: dict[str, float]
+    #: worker time (s) and steps per (controller, suite): where a benchmark's time goes
+    suite_seconds: dict[tuple[str, str], float] = field(default_factory=dict)
+    suite_steps: dict[tuple[str, str], int] = field(default_factory=dict)
 
 
 def run_benchmark(controllers: Sequence[str], suites: Sequence[Suite], episodes: int, *,
@@ -272,8 +276,13 @@ def run_benchmark(controllers: Sequence[str], suites: Sequence[Suite], episodes:
     trajectories: dict[tuple[str, str], dict[int, dict[str, list[float]]]] = {}
     unavailable: dict[str, str] = {}
     worker_seconds: dict[str, float] = {}
+    suite_seconds: dict[tuple[str, str], float] = {}
+    suite_steps: dict[tuple[str, str], int] = {}
     for res in stream:
+        key = (res.controller, res.suite)
         worker_seconds[res.controller] = worker_seconds.get(res.controller, 0.0) + res.seconds
+        suite_seconds[key] = suite_seconds.get(key, 0.0) + res.seconds
+        suite_steps[key] = suite_steps.get(key, 0) + sum(m.steps for m in res.metrics)
         if res.unavailable is not None:
             unavailable[res.controller] = res.unavailable
             continue
@@ -287,7 +296,7 @@ def run_benchmark(controllers: Sequence[str], suites: Sequence[Suite], episodes:
                 rows.append(aggregate(eps))
                 all_eps.extend(eps)
     return BenchmarkResult(rows, all_eps, trajectories, unavailable,
-                           time.perf_counter() - t0, worker_seconds)
+                           time.perf_counter() - t0, worker_seconds, suite_seconds, suite_steps)
 
 
 # ---------------------------------------------------------------------------- output
@@ -364,6 +373,15 @@ def write_results(result: BenchmarkResult, out: Path, command: str,
             w.writeheader()
             w.writerows(eps)
         written.append(out / "episodes.csv")
+    if result.suite_seconds:
+        with open(out / "timing.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["controller", "suite", "worker_seconds", "steps", "us_per_step"])
+            for (name, suite), sec in sorted(result.suite_seconds.items(), key=lambda kv: -kv[1]):
+                steps = result.suite_steps.get((name, suite), 0)
+                w.writerow([name, suite, f"{sec:.3f}", steps,
+                            f"{1e6 * sec / steps:.1f}" if steps else ""])
+        written.append(out / "timing.csv")
     (out / "table.md").write_text(markdown_table(result.rows) + "\n")
     (out / "summary.md").write_text(summary_table(result.rows) + "\n")
     (out / "command.txt").write_text(command + "\n")
