@@ -78,6 +78,23 @@ def _independent_rows(C: np.ndarray, candidates: list[tuple[int, int]]) -> list[
     return [candidates[j - 1] for j in sorted(jpvt[:rank])]
 
 
+#: From this many initial working rows on, :func:`solve_active_set` factors them with LAPACK
+#: (blocked, ~140 us for 63 rows in 74 variables) instead of one Householder update per row in
+#: the kernel (~470 us): a slack level starts with every slack row pinned.
+_LAPACK_FACTOR_ROWS = 16
+_NO_FACTORS = np.zeros((0, 0))
+
+
+def _qr_complete(AT: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Full Q (n x n, C order) and the k x k triangle R of A^T = Q [R; 0], by LAPACK."""
+    n, k = AT.shape
+    qr, tau, _, _ = lapack.dgeqrf(AT)
+    full = np.zeros((n, n), order="F")
+    full[:, :k] = qr
+    q, _, _ = lapack.dorgqr(full, tau)
+    return np.ascontiguousarray(q), np.ascontiguousarray(qr[:k, :k])
+
+
 def _one_sided(
     C: np.ndarray,
     lower: np.ndarray,
@@ -168,11 +185,15 @@ def solve_active_set(
     slack -= G @ x
     orig_a, g_up, g_lo = _one_sided_index(m, orig, where_g, nu, cache)
     row_scale = 1e-12 * float(np.abs(C).max(initial=0.0)) * n
+    if len(W) >= _LAPACK_FACTOR_ROWS:
+        q0, r0 = _qr_complete(C[[i for i, _ in W]].T)
+    else:
+        q0 = r0 = _NO_FACTORS
     x, rows, sides, k, iterations, converged = active_set_kernel(
         np.ascontiguousarray(H, dtype=float), np.asarray(g, dtype=float),
         np.ascontiguousarray(C, dtype=float), G, slack, orig_a, nu, g_up, g_lo, x,
         np.array([i for i, _ in W], dtype=np.int64), np.array([s for _, s in W], dtype=np.int64),
-        int(max_iter), row_scale, 1e-10,
+        int(max_iter), row_scale, 1e-10, q0, r0,
     )
     return ActiveSetResult(x, _working_rows(rows, sides, k), int(iterations), bool(converged))
 

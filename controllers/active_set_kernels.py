@@ -36,12 +36,12 @@ def _qr_append(Q: np.ndarray, R: np.ndarray, k: int, a: np.ndarray) -> None:
     the others.
     """
     n = Q.shape[0]
-    w = np.empty(n)
-    for j in range(n):
-        s = 0.0
-        for i in range(n):
-            s += Q[i, j] * a[i]
-        w[j] = s
+    w = np.zeros(n)
+    for i in range(n):  # w = Q^T a, row by row (contiguous), over the nonzeros of a
+        ai = a[i]
+        if ai != 0.0:
+            for j in range(n):
+                w[j] += Q[i, j] * ai
     sigma = 0.0
     for j in range(k, n):
         sigma += w[j] * w[j]
@@ -434,13 +434,17 @@ def active_set_kernel(
     max_iter: int,
     row_scale: float,
     mu_scale: float,
+    q0: np.ndarray,
+    r0: np.ndarray,
 ):
     """The primal active-set method of :func:`~controllers.active_set.solve_active_set`.
 
     Args: H, g the objective; C the constraint rows; G, slack the one-sided rows and their
     slack h - G x0 (updated in place), orig/nu/g_up/g_lo as in :func:`chain_kernel`; x0 the
     feasible start; init_rows/init_sides an independent initial working set; max_iter,
-    row_scale (ratio-test threshold per unit |p|_max) and mu_scale (multiplier tolerance).
+    row_scale (ratio-test threshold per unit |p|_max) and mu_scale (multiplier tolerance);
+    q0 (n x n), r0 (k x k upper): A_W^T = q0 [r0; 0] of the initial working set, or empty
+    (0 x 0) arrays to factor it here.
 
     Returns (x, working rows, sides, count, iterations, converged).
     """
@@ -467,7 +471,13 @@ def active_set_kernel(
         if g_lo[i] >= 0:
             excluded[g_lo[i]] = True
         k += 1
-    _qr_rebuild(A, k, q, r)
+    if q0.shape[0] == n:
+        q[:, :] = q0
+        for i in range(k):
+            for jj in range(k):
+                r[i, jj] = r0[i, jj] if jj >= i else 0.0
+    else:
+        _qr_rebuild(A, k, q, r)
     for it in range(max_iter):
         for i in range(n):
             s = g[i]
