@@ -78,21 +78,12 @@ def _independent_rows(C: np.ndarray, candidates: list[tuple[int, int]]) -> list[
     return [candidates[j - 1] for j in sorted(jpvt[:rank])]
 
 
-#: From this many initial working rows on, :func:`solve_active_set` factors them with LAPACK
-#: (blocked, ~140 us for 63 rows in 74 variables) instead of one Householder update per row in
-#: the kernel (~470 us): a slack level starts with every slack row pinned.
+#: From this many initial working-set candidates on, :func:`solve_active_set` selects and
+#: factors them with one pivoted LAPACK QR (~140 us for 63 rows in 74 variables) instead of a
+#: rank test plus one Householder update per row in the kernel (~470 us): a slack level starts
+#: with every slack row pinned.
 _LAPACK_FACTOR_ROWS = 16
 _NO_FACTORS = np.zeros((0, 0))
-
-
-def _qr_complete(AT: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Full Q (n x n, C order) and the k x k triangle R of A^T = Q [R; 0], by LAPACK."""
-    n, k = AT.shape
-    qr, tau, _, _ = lapack.dgeqrf(AT)
-    full = np.zeros((n, n), order="F")
-    full[:, :k] = qr
-    q, _, _ = lapack.dorgqr(full, tau)
-    return np.ascontiguousarray(q), np.ascontiguousarray(qr[:k, :k])
 
 
 def _one_sided(
@@ -178,17 +169,20 @@ def solve_active_set(
                 if abs(Cx[i] - bound) <= act_tol[i]:
                     candidates.append((i, side))
                     seen.add(i)
-    W = _independent_rows(C, candidates)
+    if len(candidates) >= _LAPACK_FACTOR_ROWS:
+        # One pivoted LAPACK QR picks the independent rows and factors them (full Q).
+        W, q0, r0 = _factor_independent(C, candidates, full=True)
+        if q0 is None:
+            q0 = r0 = _NO_FACTORS
+    else:
+        W = _independent_rows(C, candidates)
+        q0 = r0 = _NO_FACTORS
     # One-sided form of the finite bounds for the ratio test: G x <= h (see
     # solve_rank_one_chain); slack = h - G x is updated with every step.
     G, slack, orig, nu, where_g = _one_sided(C, lower, upper, cache)
     slack -= G @ x
     orig_a, g_up, g_lo = _one_sided_index(m, orig, where_g, nu, cache)
     row_scale = 1e-12 * float(np.abs(C).max(initial=0.0)) * n
-    if len(W) >= _LAPACK_FACTOR_ROWS:
-        q0, r0 = _qr_complete(C[[i for i, _ in W]].T)
-    else:
-        q0 = r0 = _NO_FACTORS
     x, rows, sides, k, iterations, converged = active_set_kernel(
         np.ascontiguousarray(H, dtype=float), np.asarray(g, dtype=float),
         np.ascontiguousarray(C, dtype=float), G, slack, orig_a, nu, g_up, g_lo, x,
@@ -211,13 +205,14 @@ def _factor(C: np.ndarray, W: list[tuple[int, int]]) -> tuple[np.ndarray, np.nda
 
 
 def _factor_independent(
-    C: np.ndarray, candidates: list[tuple[int, int]]
+    C: np.ndarray, candidates: list[tuple[int, int]], full: bool = False
 ) -> tuple[list[tuple[int, int]], np.ndarray | None, np.ndarray | None]:
     """A maximal independent subset of the candidate rows, in the order of its factors.
 
     One QR with column pivoting (``dgeqp3``) of the candidates' transpose: its first ``rank``
     pivots are independent rows, and Q1 of their factorisation follows from the same
-    reflectors (``dorgqr``); R is the leading ``rank x rank`` block.
+    reflectors (``dorgqr``); R is the leading ``rank x rank`` block. ``full``: the whole
+    orthogonal Q (n x n, C order, as the compiled kernels take it) instead of Q1.
     """
     if not candidates:
         return [], None, None
@@ -228,6 +223,12 @@ def _factor_independent(
         return [], None, None
     rank = int(np.sum(diag > 1e-9 * diag[0]))
     W = [candidates[j - 1] for j in jpvt[:rank]]
+    if full:
+        n = qr.shape[0]
+        padded = np.zeros((n, n), order="F")
+        padded[:, :rank] = qr[:, :rank]
+        q, _, _ = lapack.dorgqr(padded, tau[:rank])
+        return W, np.ascontiguousarray(q), np.ascontiguousarray(qr[:rank, :rank])
     q, _, _ = lapack.dorgqr(qr[:, :rank], tau[:rank])
     return W, q, qr[:rank, :rank]
 

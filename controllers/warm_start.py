@@ -25,11 +25,83 @@ violating one (hard constraints first, then the slack levels in order), so a can
 does not fit (a hard bound, a jerk limit, a curve speed limit) is simply not chosen. The plan
 does not depend on the starting point: every level's optimal value is unique and fixed
 before the next one, and the speed levels leave a unique point.
+
+Both functions run compiled (numba): a closed loop tries up to 9 decelerations per plan, ~55 us
+each in Python.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
+
+
+@njit(cache=True, error_model="numpy")
+def _stop_profile(h: np.ndarray, v0: float, a0: float, decel: float,
+                  u: np.ndarray, x: np.ndarray) -> bool:
+    """:func:`stop_profile` into u (K - 1) and x (K); False where it returns None (compiled:
+    a closed loop calls it up to 9 times per plan)."""
+    K = h.size
+    for k in range(K - 1):
+        u[k] = 0.0
+    v_prev, a_prev = v0, a0
+    stopped = False
+    for j in range(1, K):
+        a_stop = -(2.0 * v_prev + h[j - 1] * a_prev) / (h[j - 1] + h[j])
+        if -decel <= a_stop <= decel:
+            u[j - 1] = a_stop
+            stopped = True
+            break
+        v_next = v_prev + 0.5 * h[j - 1] * (a_prev - decel)
+        if v_next < 0.0:
+            return False
+        u[j - 1] = -decel
+        v_prev, a_prev = v_next, -decel
+    if not stopped:
+        return False
+    # Positions and speeds by (15): x_{k+1} = x_k + h v_k + h^2/3 a_k + h^2/6 a_{k+1},
+    # v_{k+1/2} = v_k + 3/8 h a_k + 1/8 h a_{k+1}.
+    xk, vk, ak = 0.0, v0, a0
+    floor = -1e-12 * (1.0 + abs(vk))
+    for k in range(K):
+        a_next = u[k] if k < K - 1 else 0.0
+        hk = h[k]
+        if vk + 0.375 * hk * ak + 0.125 * hk * a_next < floor:
+            return False
+        xk += hk * vk + hk * hk / 3.0 * ak + hk * hk / 6.0 * a_next
+        vk += 0.5 * hk * (ak + a_next)
+        if vk < floor:
+            return False
+        ak = a_next
+        x[k] = xk
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _stop_profiles(h: np.ndarray, v0: float, a0: float, lo: float, hi: float, steps: int,
+                   bound: np.ndarray, u: np.ndarray) -> bool:
+    """:func:`stop_profiles` into u; False when no deceleration gives a profile."""
+    K = h.size
+    x = np.empty(K)
+    last = np.empty(K - 1)
+    found = False
+    for i in range(steps + 1):
+        b = lo + (hi - lo) * i / steps if steps else hi
+        if not _stop_profile(h, v0, a0, b, u, x):
+            continue
+        found = True
+        last[:] = u
+        inside = True
+        for k in range(K):
+            if not x[k] <= bound[k]:
+                inside = False
+                break
+        if inside:
+            return True
+        if hi <= lo:
+            break
+    u[:] = last
+    return found
 
 
 def stop_profile(
@@ -48,39 +120,11 @@ def stop_profile(
     """
     if not decel > 0.0:
         raise ValueError(f"decel must be > 0, got {decel!r}")
-    h = [float(x) for x in intervals]
-    K = len(h)
-    u = [0.0] * (K - 1)
-    v_prev, a_prev = float(v0), float(a0)
-    for j in range(1, K):
-        a_stop = -(2.0 * v_prev + h[j - 1] * a_prev) / (h[j - 1] + h[j])
-        if -decel <= a_stop <= decel:
-            u[j - 1] = a_stop
-            break
-        v_next = v_prev + 0.5 * h[j - 1] * (a_prev - decel)
-        if v_next < 0.0:
-            return None
-        u[j - 1] = -decel
-        v_prev, a_prev = v_next, -decel
-    else:
+    h = np.ascontiguousarray(intervals, dtype=float)
+    u, x = np.empty(h.size - 1), np.empty(h.size)
+    if not _stop_profile(h, float(v0), float(a0), float(decel), u, x):
         return None
-    # Positions and speeds by (15): x_{k+1} = x_k + h v_k + h^2/3 a_k + h^2/6 a_{k+1},
-    # v_{k+1/2} = v_k + 3/8 h a_k + 1/8 h a_{k+1}.
-    x = [0.0] * K
-    xk, vk, ak = 0.0, float(v0), float(a0)
-    floor = -1e-12 * (1.0 + abs(vk))
-    for k in range(K):
-        a_next = u[k] if k < K - 1 else 0.0
-        hk = h[k]
-        if vk + 0.375 * hk * ak + 0.125 * hk * a_next < floor:
-            return None
-        xk += hk * vk + hk * hk / 3.0 * ak + hk * hk / 6.0 * a_next
-        vk += 0.5 * hk * (ak + a_next)
-        if vk < floor:
-            return None
-        ak = a_next
-        x[k] = xk
-    return np.array(u), np.array(x)
+    return u, x
 
 
 def stop_profiles(
@@ -101,16 +145,8 @@ def stop_profiles(
     lo, hi = float(decels[0]), float(decels[1])
     if not 0.0 < lo <= hi:
         raise ValueError(f"decels must satisfy 0 < low <= high, got {decels!r}")
-    bound = np.inf if x_bound is None else np.asarray(x_bound, dtype=float)
-    last = None
-    for i in range(steps + 1):
-        b = lo + (hi - lo) * i / steps if steps else hi
-        r = stop_profile(intervals, v0, a0, b)
-        if r is None:
-            continue
-        last = r[0]
-        if np.all(r[1] <= bound):
-            return [r[0]]
-        if hi <= lo:
-            break
-    return [] if last is None else [last]
+    h = np.ascontiguousarray(intervals, dtype=float)
+    bound = (np.full(h.size, np.inf) if x_bound is None
+             else np.broadcast_to(np.asarray(x_bound, dtype=float), (h.size,)).copy())
+    u = np.empty(h.size - 1)
+    return [u] if _stop_profiles(h, float(v0), float(a0), lo, hi, int(steps), bound, u) else []
