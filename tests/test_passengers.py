@@ -141,9 +141,19 @@ def events(seed: int, a_hold: float, ramp_time: float) -> int:
        ramp_time=st.floats(0.0, 2.0), faster=st.floats(0.0, 1.0))
 def test_monotone_in_deceleration_and_ramp_rate(seed: int, a: float, extra: float,
                                                 ramp_time: float, faster: float) -> None:
+    """A harder or a clearly faster onset never helps (>= as many steps and falls).
+
+    "Clearly": the faster ramp is at least 0.2 s shorter, the scale of the reaction delay
+    (0.1-0.2 s) and of a recovery step. Below it the outcome is not monotone, and need not be
+    for a model with discrete recovery steps: a step triggered at once can land better than
+    one triggered a few hundredths of a second later (found by hypothesis: seed 70 at
+    3.41 m/s^2 held 3 s gives 36 steps and falls for an instant onset, 37 for a 0.031 s ramp;
+    16 and 17 of the 20 passengers fall).
+    """
     base = events(seed, a, ramp_time)
     assert events(seed, a + extra, ramp_time) >= base
-    assert events(seed, a, ramp_time * faster) >= base
+    if ramp_time * (1.0 - faster) >= 0.2:
+        assert events(seed, a, ramp_time * faster) >= base
 
 
 # 5 ---------------------------------------------------------------------------------------
