@@ -148,7 +148,6 @@ def solve_active_set(
             that depend on C and on which bounds are finite only; see ``_one_sided``).
     """
     x = np.array(x0, dtype=float)
-    n = x.size
     m = C.shape[0]
     Cx = C @ x
     is_eq = lower == upper
@@ -182,7 +181,7 @@ def solve_active_set(
     G, slack, orig, nu, where_g = _one_sided(C, lower, upper, cache)
     slack -= G @ x
     orig_a, g_up, g_lo = _one_sided_index(m, orig, where_g, nu, cache)
-    row_scale = 1e-12 * float(np.abs(C).max(initial=0.0)) * n
+    row_scale = _row_scale(C, cache)
     x, rows, sides, k, iterations, converged = active_set_kernel(
         np.ascontiguousarray(H, dtype=float), np.asarray(g, dtype=float),
         np.ascontiguousarray(C, dtype=float), G, slack, orig_a, nu, g_up, g_lo, x,
@@ -428,7 +427,7 @@ def solve_rank_one_chain(
     W, _, _ = _factor_independent(C, candidates)
     G, slack, orig, nu, where_g = _one_sided(C, lower, upper, cache)
     orig_a, g_up, g_lo = _one_sided_index(m, orig, where_g, nu, cache)
-    row_scale = 1e-12 * float(np.abs(C).max(initial=0.0)) * n
+    row_scale = _row_scale(C, cache)
     y, rows, sides, k, iterations, solved, start, converged = chain_kernel(
         np.ascontiguousarray(cs, dtype=float), np.asarray(rs, dtype=float),
         np.ascontiguousarray(C, dtype=float), G, slack, orig_a, nu, g_up, g_lo,
@@ -438,6 +437,17 @@ def solve_rank_one_chain(
     )
     return ChainResult(y, _working_rows(rows, sides, k), iterations.tolist(), solved.tolist(),
                        start, bool(converged))
+
+
+def _row_scale(C: np.ndarray, cache: dict | None) -> float:
+    """1e-12 |C|_max n: the ratio test's round-off threshold per unit step (cached per C)."""
+    entry = None if cache is None else cache.get("row_scale")
+    if entry is not None and entry[0] is C:
+        return entry[1]
+    scale = 1e-12 * float(np.abs(C).max(initial=0.0)) * C.shape[1]
+    if cache is not None:
+        cache["row_scale"] = (C, scale)
+    return scale
 
 
 def _working_rows(rows: np.ndarray, sides: np.ndarray, k: int) -> list[tuple[int, int]]:

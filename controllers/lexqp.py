@@ -486,6 +486,7 @@ class LexQP:
         ineq_upper: np.ndarray | None = None,
         level_data: Sequence[tuple[np.ndarray, np.ndarray] | np.ndarray] = (),
         initial_guess: np.ndarray | None = None,
+        check: bool = True,
     ) -> LexSolution:
         """Solve the hierarchy for the given vectors.
 
@@ -499,9 +500,13 @@ class LexQP:
                 Several candidates, as the rows of a 2-D array: the solver starts from the
                 lexicographically least violating of them and its default point
                 (:meth:`_best_start`).
+            check: validate every vector's shape and values (False: the caller builds them
+                from this problem's own structure, as LexMPC and the shield do; only NaN is
+                then rejected, by one test over all of them).
         """
         t0 = time.perf_counter()
-        st = self.settings
+        if not check:
+            return self._solve(eq_rhs, ineq_lower, ineq_upper, level_data, initial_guess, t0)
         if len(level_data) != len(self.levels):
             raise ValueError(f"expected data for {len(self.levels)} levels, got {len(level_data)}")
         p_eq, mC = self.E.shape[0], self.C.shape[0]
@@ -533,7 +538,28 @@ class LexQP:
             for lv, v in zip(self.levels, checked, strict=True):
                 if lv.kind == "equality":
                     _vector(f"{lv.name}.target", v, v.size, finite=True)  # raises, naming it
-        level_data = checked
+        return self._solve(e, lo_h, hi_h, checked, initial_guess, t0)
+
+    def _solve(
+        self,
+        e: np.ndarray | None,
+        lo_h: np.ndarray | None,
+        hi_h: np.ndarray | None,
+        level_data: Sequence[tuple[np.ndarray, np.ndarray] | np.ndarray],
+        initial_guess: np.ndarray | None,
+        t0: float,
+    ) -> LexSolution:
+        """:meth:`solve` after its input checks (vectors of the right shapes)."""
+        st = self.settings
+        mC = self.C.shape[0]
+        if e is None:
+            e = np.zeros(0)
+        if lo_h is None:
+            lo_h = np.full(mC, -_INF)
+        if hi_h is None:
+            hi_h = np.full(mC, _INF)
+        if np.isnan(e).any() or np.isnan(lo_h).any() or np.isnan(hi_h).any():
+            raise ValueError("eq_rhs, ineq_lower and ineq_upper must be free of NaN")
         # Particular point on E z = e, moved towards the initial guess within the free space.
         z = self._E_pinv @ e if e.size else np.zeros(self.n)
         if self.E.shape[0] and np.max(np.abs(self.E @ z - e), initial=0.0) > 1e-8 * (

@@ -147,6 +147,9 @@ class _Formulation:
                 row = row + 0.5 * m.intervals[k] * Aq[k : k + 1]
             levels.append(Level(f"v{k}", row, "equality"))
         self.levels = levels
+        self._speed_index = {lv.name: int(lv.name[1:]) for lv in levels
+                             if lv.name not in ("collision", "comfort")}
+        self._comfort_bound = np.full(n, params.comfort_accel)
         self.solver = LexQP(
             n, eq_matrix=self.eq_row, ineq_matrix=C, levels=levels, settings=settings
         )
@@ -177,23 +180,25 @@ class _Formulation:
             lo.append(np.full(K, -math.inf))
             hi.append(x_obs - xc)
         data: list[Any] = []
+        targets = vdes - (self.V_const[0] * v0 + self.V_const[1] * a0)  # v_k = v_des, (3)
         for level in self.levels:
             if level.name == "collision":
                 data.append((np.full(K, -math.inf), x_obs - xc))
             elif level.name == "comfort":
                 if comfort_bound is None:
-                    data.append((np.full(n, -p.comfort_accel), np.full(n, p.comfort_accel)))
+                    data.append((-self._comfort_bound, self._comfort_bound))
                 else:  # per-point comfort bounds (on curves, controllers.curvature)
                     data.append((-comfort_bound, comfort_bound))
             else:
-                k = int(level.name[1:])
-                data.append(
-                    np.array([vdes - (self.V_const[0][k - 1] * v0 + self.V_const[1][k - 1] * a0)])
-                )
+                k = self._speed_index[level.name]
+                data.append(targets[k - 1 : k])
         starts = stop_profiles(self.motion.intervals, v0, a0, self.stop_decels, x_obs)
         if starts:  # candidate starts for the slack levels; the solver keeps the best
             guess = np.vstack(([guess] if guess is not None else []) + starts)
-        return self.solver.solve(e, np.concatenate(lo), np.concatenate(hi), data, guess)
+        # The vectors are built here from this formulation's own structure: the solver's
+        # shape checks are skipped (it still rejects NaN).
+        return self.solver.solve(e, np.concatenate(lo), np.concatenate(hi), data, guess,
+                                 check=False)
 
     def to_plan(
         self,

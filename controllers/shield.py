@@ -501,7 +501,7 @@ class MPCShield(gym.Wrapper):
             self.lexqp_solves += 1
             e, lo, hi, data = prob.bounds(v0, a0, x_obs)
             data[-1] = np.array([target])
-            sol = prob.solver.solve(e, lo, hi, data, initial_guess=shifted)
+            sol = prob.solver.solve(e, lo, hi, data, initial_guess=shifted, check=False)
             u = sol.z
             collision = sol.value("collision")
             status = sol.status
