@@ -129,6 +129,12 @@ class BusVehicle(ControlledVehicle):
         displacement: only bodies that actually overlap are a crash (the env ends the episode)."""
         if other is self or not (self.collidable and other.collidable):
             return
+        # highway-env's spherical pre-check (at dt = 0) in scalars: most pairs are far apart,
+        # and its NumPy norm costs more than the rest of the test for them.
+        p, q = self.position, other.position
+        if math.hypot(float(q[0]) - float(p[0]), float(q[1]) - float(p[1])) > (
+                self.diagonal + other.diagonal) / 2:
+            return
         intersecting, _, _ = self._is_colliding(other, 0.0)
         if intersecting:
             if other.solid:

@@ -105,6 +105,10 @@ class EpisodeMetrics:
         return d
 
 
+#: the observation's pedestrian field prefixes (the next one and the one behind it)
+_PEDESTRIANS = ("pedestrian", "pedestrian2")
+
+
 class EpisodeRecorder:
     """Accumulates one episode's metrics from ``reset`` / ``step`` outputs.
 
@@ -129,7 +133,7 @@ class EpisodeRecorder:
             # the closed loop's float32 tolerance, as the controllers have with an env
             self._strict.feasibility_tolerance = 1e-3
 
-    def _f(self, obs: np.ndarray, name: str, default: float = 0.0) -> float:
+    def _f(self, obs: Any, name: str, default: float = 0.0) -> float:
         i = self.index.get(name)
         return default if i is None else float(obs[i])
 
@@ -159,7 +163,7 @@ class EpisodeRecorder:
         self.decisions: list[float] = []
         # obstacles seen: key -> (t, v, a, v_des, obstacle kwargs for plan())
         self.appeared: dict[Any, tuple[float, float, float, float, dict[str, Any]]] = {}
-        self._last_obs = np.asarray(obs)
+        self._last_obs = np.asarray(obs).tolist()
         self._note_obstacle(obs, info)
 
     def _note_obstacle(self, obs: np.ndarray, info: Mapping[str, Any]) -> None:
@@ -197,11 +201,10 @@ class EpisodeRecorder:
             self.stop_errors.append(abs(d))
 
     def _region_v(self, obs: np.ndarray) -> bool:
-        v, a = self._f(obs, "speed"), self._f(obs, "accel")
-        for prefix in ("pedestrian", "pedestrian2"):
-            if self._f(obs, f"{prefix}_present") > 0.5 and step_in_region(
-                    self._f(obs, f"{prefix}_time_to_step_in"), self._f(obs, f"{prefix}_distance"),
-                    v, self.params, a) == 5:
+        for prefix in _PEDESTRIANS:
+            if self._f(obs, prefix + "_present") > 0.5 and step_in_region(
+                    self._f(obs, prefix + "_time_to_step_in"), self._f(obs, prefix + "_distance"),
+                    self._f(obs, "speed"), self.params, self._f(obs, "accel")) == 5:
                 return True
         return False
 
@@ -225,6 +228,7 @@ class EpisodeRecorder:
              decision_seconds: float | None = None) -> None:
         """Record one step (the observation and info it returned, and the decision time)."""
         prev_obs = self._last_obs
+        obs = np.asarray(obs).tolist()  # plain floats: cheap field reads
         self.steps += 1
         s = self.sums
         for key in ("comfort_excess_time", "comfort_excess_area", "safety_excess_time",
@@ -253,7 +257,7 @@ class EpisodeRecorder:
         else:
             self._note_obstacle(obs, info)
         self.arrived = self.arrived or bool(info.get("arrived", False))
-        self._last_obs = np.asarray(obs)
+        self._last_obs = obs
 
     def finish(self) -> EpisodeMetrics:
         """The episode's metrics."""
