@@ -173,6 +173,53 @@ def _drop_row(A: np.ndarray, rows: np.ndarray, sides: np.ndarray, k: int, pos: i
 
 
 @njit(cache=True, error_model="numpy")
+def _ratio_step(G: np.ndarray, p: np.ndarray, excluded: np.ndarray, slack: np.ndarray,
+                thresh: float, Gp: np.ndarray, y: np.ndarray) -> int:
+    """Ratio test and step: the rows of G not excluded (working rows) that p moves towards
+    their bound by more than ``thresh`` can block; y += alpha p with the largest alpha <= 1
+    they allow, slack -= alpha G p. Returns the blocking row of G, or -1 (a full step)."""
+    ng, n = G.shape
+    g_block = -1
+    best_ratio = math.inf
+    for g in range(ng):
+        s = 0.0
+        for i in range(n):
+            s += G[g, i] * p[i]
+        if excluded[g]:
+            s = 0.0
+        Gp[g] = s
+        if s > thresh:
+            ratio = slack[g] / s
+            if ratio < best_ratio:
+                best_ratio, g_block = ratio, g
+    alpha = 1.0
+    if g_block >= 0 and best_ratio < 1.0:
+        alpha = max(best_ratio, 0.0)
+    else:
+        g_block = -1
+    for i in range(n):
+        y[i] += alpha * p[i]
+    for g in range(ng):
+        slack[g] -= alpha * Gp[g]
+    return g_block
+
+
+@njit(cache=True, error_model="numpy")
+def _add_row(A: np.ndarray, rows: np.ndarray, sides: np.ndarray, k: int, i_in: int, side: int,
+             C: np.ndarray, g_up: np.ndarray, g_lo: np.ndarray, excluded: np.ndarray) -> int:
+    """Constraint row i_in joins the working set (its one-sided rows leave the ratio test);
+    returns the new count. The caller updates the factorisation."""
+    A[k, :] = C[i_in, :]
+    rows[k] = i_in
+    sides[k] = side
+    if g_up[i_in] >= 0:
+        excluded[g_up[i_in]] = True
+    if g_lo[i_in] >= 0:
+        excluded[g_lo[i_in]] = True
+    return k + 1
+
+
+@njit(cache=True, error_model="numpy")
 def chain_kernel(
     cs: np.ndarray,
     rs: np.ndarray,
@@ -220,15 +267,7 @@ def chain_kernel(
     Gp = np.zeros(ng)
     k = 0
     for kk in range(init_rows.size):
-        i = init_rows[kk]
-        A[k, :] = C[i, :]
-        rows[k] = i
-        sides[k] = init_sides[kk]
-        if g_up[i] >= 0:
-            excluded[g_up[i]] = True
-        if g_lo[i] >= 0:
-            excluded[g_lo[i]] = True
-        k += 1
+        k = _add_row(A, rows, sides, k, init_rows[kk], init_sides[kk], C, g_up, g_lo, excluded)
     _qr_rebuild(A, k, q, r)
     iterations = np.zeros(t, dtype=np.int64)
     solved = np.zeros(t, dtype=np.bool_)
@@ -315,28 +354,7 @@ def chain_kernel(
             for i in range(n):
                 p[i] = pc[i] * f
             thresh = row_scale * abs(res) / math.sqrt(pc2)
-            g_block = -1
-            best_ratio = math.inf
-            for g in range(ng):
-                s = 0.0
-                for i in range(n):
-                    s += G[g, i] * p[i]
-                if excluded[g]:
-                    s = 0.0
-                Gp[g] = s
-                if s > thresh:
-                    ratio = slack[g] / s
-                    if ratio < best_ratio:
-                        best_ratio, g_block = ratio, g
-            alpha = 1.0
-            if g_block >= 0 and best_ratio < 1.0:
-                alpha = max(best_ratio, 0.0)
-            else:
-                g_block = -1
-            for i in range(n):
-                y[i] += alpha * p[i]
-            for g in range(ng):
-                slack[g] -= alpha * Gp[g]
+            g_block = _ratio_step(G, p, excluded, slack, thresh, Gp, y)
             res = rs[j]
             for i in range(n):
                 res += c[i] * y[i]
@@ -344,16 +362,9 @@ def chain_kernel(
                 iterations[j] = it + 1
                 done = True
                 break
-            i_in = orig[g_block]
-            A[k, :] = C[i_in, :]
-            rows[k] = i_in
-            sides[k] = 1 if g_block < nu else -1
-            if g_up[i_in] >= 0:
-                excluded[g_up[i_in]] = True
-            if g_lo[i_in] >= 0:
-                excluded[g_lo[i_in]] = True
-            _qr_append(q, r, k, A[k])
-            k += 1
+            _qr_append(q, r, k, C[orig[g_block]])
+            k = _add_row(A, rows, sides, k, orig[g_block], 1 if g_block < nu else -1, C, g_up,
+                         g_lo, excluded)
         if not done:
             converged = False
             iterations[j] = max_iter
@@ -462,15 +473,7 @@ def active_set_kernel(
     Gp = np.zeros(ng)
     k = 0
     for kk in range(init_rows.size):
-        i = init_rows[kk]
-        A[k, :] = C[i, :]
-        rows[k] = i
-        sides[k] = init_sides[kk]
-        if g_up[i] >= 0:
-            excluded[g_up[i]] = True
-        if g_lo[i] >= 0:
-            excluded[g_lo[i]] = True
-        k += 1
+        k = _add_row(A, rows, sides, k, init_rows[kk], init_sides[kk], C, g_up, g_lo, excluded)
     if q0.shape[0] == n:
         q[:, :] = q0
         for i in range(k):
@@ -543,38 +546,9 @@ def active_set_kernel(
             k = _drop_row(A, rows, sides, k, worst, g_up, g_lo, excluded)
             continue
         # Ratio test over the rows not in W that p moves towards their bound.
-        thresh = row_scale * p_max
-        g_block = -1
-        best_ratio = math.inf
-        for gg in range(ng):
-            s = 0.0
-            for i in range(n):
-                s += G[gg, i] * p[i]
-            if excluded[gg]:
-                s = 0.0
-            Gp[gg] = s
-            if s > thresh:
-                ratio = slack[gg] / s
-                if ratio < best_ratio:
-                    best_ratio, g_block = ratio, gg
-        alpha = 1.0
-        if g_block >= 0 and best_ratio < 1.0:
-            alpha = max(best_ratio, 0.0)
-        else:
-            g_block = -1
-        for i in range(n):
-            x[i] += alpha * p[i]
-        for gg in range(ng):
-            slack[gg] -= alpha * Gp[gg]
+        g_block = _ratio_step(G, p, excluded, slack, row_scale * p_max, Gp, x)
         if g_block >= 0:
-            i_in = orig[g_block]
-            A[k, :] = C[i_in, :]
-            rows[k] = i_in
-            sides[k] = 1 if g_block < nu else -1
-            if g_up[i_in] >= 0:
-                excluded[g_up[i_in]] = True
-            if g_lo[i_in] >= 0:
-                excluded[g_lo[i_in]] = True
-            _qr_append(q, r, k, A[k])
-            k += 1
+            _qr_append(q, r, k, C[orig[g_block]])
+            k = _add_row(A, rows, sides, k, orig[g_block], 1 if g_block < nu else -1, C, g_up,
+                         g_lo, excluded)
     return x, rows, sides, k, max_iter, False
