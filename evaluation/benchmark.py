@@ -126,7 +126,8 @@ def run_chunk(chunk: Chunk) -> ChunkResult:
         out.unavailable = str(err)
         return out
     base = env.unwrapped
-    recorder = EpisodeRecorder(base.observation_fields, base.params, float(base.config["dt"]))
+    recorder = EpisodeRecorder(base.observation_fields, base.params, float(base.config["dt"]),
+                               env=base)
     for ep in chunk.episodes:
         obs, info = env.reset(seed=ep.seed, options=suite.reset_options(ep))
         _reset_policy(policy, ep.seed)

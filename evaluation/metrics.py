@@ -118,10 +118,15 @@ class EpisodeRecorder:
         dt: control period (s).
         avoidability: plan the strict LexMPC at a collision to decide whether it was avoidable
             (costs one plan per collision); False leaves ``avoidable_collision`` = NaN.
+        env: the env recorded; its physical limits (jerk, traction, braking) bind the
+            avoidability planner, as they bind every controller. Without it the planner may
+            ramp the deceleration faster than the bus can (measured in the full benchmark:
+            shielded agents' collisions from 18 m at 11.1 m/s called avoidable by a plan that
+            needed 16 m/s^3 of jerk against the bus's 10).
     """
 
     def __init__(self, observation_fields: Sequence[str], params: BusParams, dt: float,
-                 avoidability: bool = True) -> None:
+                 avoidability: bool = True, env: Any = None) -> None:
         self.index = {name: i for i, name in enumerate(observation_fields)}
         self.params = params
         self.dt = float(dt)
@@ -129,7 +134,8 @@ class EpisodeRecorder:
         if avoidability:
             from controllers.mpc import LexMPC
 
-            self._strict = LexMPC("strict", params=params)
+            self._strict = LexMPC("strict", params=params,
+                                  env=None if env is None else env.unwrapped)
             # the closed loop's float32 tolerance, as the controllers have with an env
             self._strict.feasibility_tolerance = 1e-3
 

@@ -109,6 +109,24 @@ def test_collisions_are_judged_against_the_strict_mpc_from_the_first_sighting() 
     assert math.isnan(unjudged.avoidable_collision)
 
 
+def test_avoidability_respects_the_bus_jerk_limit() -> None:
+    """A state recorded in the full benchmark (shielded SAC, sudden-obstacle seed 2000084): a
+    person appears 18.36 m ahead at 11.11 m/s, a = -0.46 m/s^2, 0.2 s before a grid point.
+    Reaching -3.7 m/s^2 by the grid point needs 16 m/s^3; the bus has 10, so the collision was
+    not avoidable, and the recorder of that env must say so (without the env's limits its
+    planner called it avoidable)."""
+    env = gym.make("bus_env:BusDecel-v0")
+    base = env.unwrapped
+    state = (23.8, 11.113898482304071, -0.46101519651710987, 11.11,
+             {"obstacle": 18.361827850341797})
+    verdicts = []
+    for bound in (base, None):
+        rec = EpisodeRecorder(base.observation_fields, base.params, 0.1, env=bound)
+        rec.appeared = {282.543: state}
+        verdicts.append(rec._was_avoidable({"position": 282.55, "collision_kind": "person"}))
+    assert verdicts == [0.0, 1.0]
+
+
 def test_stop_error_at_a_red_light() -> None:
     from controllers.mpc import LexMPC
 
