@@ -220,6 +220,32 @@ def _add_row(A: np.ndarray, rows: np.ndarray, sides: np.ndarray, k: int, i_in: i
 
 
 @njit(cache=True, error_model="numpy")
+def _initial_working_set(C: np.ndarray, init_rows: np.ndarray, init_sides: np.ndarray,
+                         g_up: np.ndarray, g_lo: np.ndarray, ng: int, q0: np.ndarray,
+                         r0: np.ndarray):
+    """Working-set arrays (A, rows, sides, excluded, Q, R, count) holding the initial rows,
+    factored: from q0 (n x n) and r0 when given, else here (empty q0: 0 x 0)."""
+    n = C.shape[1]
+    A = np.zeros((n, n))
+    rows = np.empty(n, dtype=np.int64)
+    sides = np.zeros(n, dtype=np.int64)
+    excluded = np.zeros(ng, dtype=np.bool_)
+    q = np.zeros((n, n))
+    r = np.zeros((n, n))
+    k = 0
+    for kk in range(init_rows.size):
+        k = _add_row(A, rows, sides, k, init_rows[kk], init_sides[kk], C, g_up, g_lo, excluded)
+    if q0.shape[0] == n:
+        q[:, :] = q0
+        for i in range(k):
+            for jj in range(k):
+                r[i, jj] = r0[i, jj] if jj >= i else 0.0
+    else:
+        _qr_rebuild(A, k, q, r)
+    return A, rows, sides, excluded, q, r, k
+
+
+@njit(cache=True, error_model="numpy")
 def chain_kernel(
     cs: np.ndarray,
     rs: np.ndarray,
@@ -255,20 +281,12 @@ def chain_kernel(
     t, n = cs.shape
     ng = G.shape[0]
     y = np.zeros(n)
-    A = np.zeros((n, n))
-    rows = np.empty(n, dtype=np.int64)
-    sides = np.zeros(n, dtype=np.int64)
-    excluded = np.zeros(ng, dtype=np.bool_)
-    q = np.zeros((n, n))
-    r = np.zeros((n, n))
+    A, rows, sides, excluded, q, r, k = _initial_working_set(
+        C, init_rows, init_sides, g_up, g_lo, ng, np.zeros((0, 0)), np.zeros((0, 0)))
     w1 = np.zeros(n)
     pc = np.zeros(n)
     p = np.zeros(n)
     Gp = np.zeros(ng)
-    k = 0
-    for kk in range(init_rows.size):
-        k = _add_row(A, rows, sides, k, init_rows[kk], init_sides[kk], C, g_up, g_lo, excluded)
-    _qr_rebuild(A, k, q, r)
     iterations = np.zeros(t, dtype=np.int64)
     solved = np.zeros(t, dtype=np.bool_)
     start = np.zeros(t)
@@ -462,25 +480,11 @@ def active_set_kernel(
     n = x0.size
     ng = G.shape[0]
     x = x0.copy()
-    A = np.zeros((n, n))
-    rows = np.empty(n, dtype=np.int64)
-    sides = np.zeros(n, dtype=np.int64)
-    excluded = np.zeros(ng, dtype=np.bool_)
-    q = np.zeros((n, n))
-    r = np.zeros((n, n))
+    A, rows, sides, excluded, q, r, k = _initial_working_set(
+        C, init_rows, init_sides, g_up, g_lo, ng, q0, r0)
     grad = np.empty(n)
     p = np.zeros(n)
     Gp = np.zeros(ng)
-    k = 0
-    for kk in range(init_rows.size):
-        k = _add_row(A, rows, sides, k, init_rows[kk], init_sides[kk], C, g_up, g_lo, excluded)
-    if q0.shape[0] == n:
-        q[:, :] = q0
-        for i in range(k):
-            for jj in range(k):
-                r[i, jj] = r0[i, jj] if jj >= i else 0.0
-    else:
-        _qr_rebuild(A, k, q, r)
     for it in range(max_iter):
         for i in range(n):
             s = g[i]
