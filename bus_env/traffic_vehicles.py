@@ -25,16 +25,59 @@ import numpy as np
 from highway_env.road.road import LaneIndex
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark, Obstacle
 
 _INF = math.inf
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """np.clip for one float."""
+    return lo if x < lo else (hi if x > hi else x)
+
+
+def _not_zero(x: float, eps: float = 1e-2) -> float:
+    """highway_env.utils.not_zero in floats."""
+    if abs(x) > eps:
+        return x
+    return eps if x >= 0 else -eps
+
+
+_QUARTER_PI = 0.25 * math.pi
+_TWO_PI = 2.0 * math.pi
+
 
 BUS_COLOR = (50, 200, 0)
 CUT_IN_COLOR = (200, 0, 150)
 BRAKING_COLOR = (255, 100, 100)
 
 
-class BusVehicle(ControlledVehicle):
+class FloatSteering:
+    """highway-env's ``ControlledVehicle.steering_control`` in Python floats.
+
+    highway-env evaluates its vehicle laws with NumPy calls on single floats (np.clip,
+    np.power, np.arcsin: ~25 per car and step, 60 % of the traffic simulation's time). This
+    mixin and :class:`TrafficCar`'s IDM methods are the same formulas in floats;
+    tests/test_traffic.py checks them against highway-env's own methods on random states and
+    whole episodes.
+    """
+
+    def steering_control(self, target_lane_index: LaneIndex) -> float:
+        """highway-env's ``ControlledVehicle.steering_control``: lateral position -> lateral
+        speed -> heading -> heading rate -> steering angle (rad)."""
+        lane = self.road.network.get_lane(target_lane_index)
+        lon, lat = lane.local_coordinates(self.position)
+        future_heading = lane.heading_at(lon + self.speed * self.TAU_PURSUIT)
+        speed = _not_zero(self.speed)
+        heading_command = math.asin(_clip(-self.KP_LATERAL * lat / speed, -1.0, 1.0))
+        heading_ref = future_heading + _clip(heading_command, -_QUARTER_PI, _QUARTER_PI)
+        error = ((heading_ref - self.heading) + math.pi) % _TWO_PI - math.pi
+        slip = math.asin(_clip(self.LENGTH / 2 / speed * (self.KP_HEADING * error), -1.0, 1.0))
+        steer_max = self.MAX_STEERING_ANGLE
+        return float(_clip(math.atan(2.0 * math.tan(slip)), -steer_max, steer_max))
+
+
+class BusVehicle(FloatSteering, ControlledVehicle):
     """The ego bus (see module docstring).
 
     Attributes:
@@ -157,7 +200,7 @@ class BusTrailPoint:
         self.crashed = False
 
 
-class TrafficCar(IDMVehicle):
+class TrafficCar(FloatSteering, IDMVehicle):
     """A highway-env IDM car that lives on a :class:`bus_env.traffic_road.TrafficRoad`.
 
     Behaviour beyond IDM/MOBIL, all off by default:
@@ -284,23 +327,84 @@ class TrafficCar(IDMVehicle):
                                  "decel": decel, "duration": duration})
 
     def act(self, action: Any = None) -> None:
+        """highway-env's ``IDMVehicle.act`` (MOBIL lane changes, lateral control, IDM along
+        the current and, while changing lanes, the target lane), in Python floats, then the
+        braking events."""
         if self.crashed:
             return
         self._events()
-        super().act()
+        self.follow_road()
+        if self.enable_lane_change:
+            self.change_lane_policy()
+        steer_max = self.MAX_STEERING_ANGLE
+        steering = _clip(self.steering_control(self.target_lane_index), -steer_max, steer_max)
+        front, rear = self.road.neighbour_vehicles(self, self.lane_index)
+        accel = self.acceleration(self, front, rear)
+        if self.lane_index != self.target_lane_index:
+            front, rear = self.road.neighbour_vehicles(self, self.target_lane_index)
+            accel = min(accel, self.acceleration(self, front, rear))
+        accel = _clip(accel, -self.ACC_MAX, self.ACC_MAX)
         if self.braking:
-            self.action["acceleration"] = min(float(self.action["acceleration"]),
-                                              -self.brake_decel)
+            accel = min(accel, -self.brake_decel)
+        self.action = {"steering": steering, "acceleration": accel}
 
     def step(self, dt: float) -> None:
+        """highway-env's ``IDMVehicle.step`` (timer, then the kinematic bicycle model of
+        ``Vehicle.step``) in floats, never reversing."""
         a = float(self.action.get("acceleration", 0.0))
         if self.speed + a * dt < 0.0:  # IDM would reverse: stop instead
             a = -self.speed / dt
         self.action["acceleration"] = a
-        super().step(dt)
+        self.timer += dt
+        self.clip_actions()
+        beta = math.atan(1 / 2 * math.tan(self.action["steering"]))
+        speed, heading = self.speed, self.heading
+        self.position[0] += speed * math.cos(heading + beta) * dt
+        self.position[1] += speed * math.sin(heading + beta) * dt
+        if self.impact is not None:
+            self.position += self.impact
+            self.crashed = True
+            self.impact = None
+        self.heading = heading + speed * math.sin(beta) / (self.LENGTH / 2) * dt
+        self.speed = speed + self.action["acceleration"] * dt
+        self.on_state_update()
         if self.speed < 0.0:
             self.speed = 0.0
         self.accel = float(self.action["acceleration"])
+
+    # ------------------------------------------------------------------ float fast paths
+    # (see FloatSteering)
+    def acceleration(self, ego_vehicle: Any, front_vehicle: Any = None,
+                     rear_vehicle: Any = None) -> float:
+        """highway-env's ``IDMVehicle.acceleration`` (the IDM law, m/s^2) for ``ego_vehicle``
+        behind ``front_vehicle``."""
+        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+            return 0
+        target = getattr(ego_vehicle, "target_speed", 0)
+        lane = ego_vehicle.lane
+        if lane and lane.speed_limit is not None:
+            target = _clip(target, 0, lane.speed_limit)
+        ratio = max(ego_vehicle.speed, 0) / abs(_not_zero(target))
+        accel = self.COMFORT_ACC_MAX * (1 - ratio**self.DELTA)
+        if front_vehicle:
+            d = ego_vehicle.lane_distance_to(front_vehicle)
+            gap = self.desired_gap(ego_vehicle, front_vehicle) / _not_zero(d)
+            accel -= self.COMFORT_ACC_MAX * gap**2
+        return accel
+
+    def desired_gap(self, ego_vehicle: Any, front_vehicle: Any = None,
+                    projected: bool = True) -> float:
+        """highway-env's ``IDMVehicle.desired_gap`` (m): d0 + v tau + v dv / (2 sqrt(a b))."""
+        ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+        v = ego_vehicle.speed
+        if projected:  # (v_ego - v_front) . direction_ego, velocities speed * (cos, sin)
+            h, hf, vf = ego_vehicle.heading, front_vehicle.heading, front_vehicle.speed
+            cx, cy = math.cos(h), math.sin(h)
+            dv = (v * cx - vf * math.cos(hf)) * cx + (v * cy - vf * math.sin(hf)) * cy
+        else:
+            dv = v - front_vehicle.speed
+        return self.DISTANCE_WANTED + v * self.TIME_WANTED + v * dv / (2 * math.sqrt(ab))
+
 
 
 class RoadObstacle(Obstacle):

@@ -289,7 +289,8 @@ def _fields_of(ctrl: Any) -> _CurveFields | None:
 def add_curve_limits(ctrl: Any, field: Callable[[str], float], world: dict[str, Any]) -> None:
     """Add the curve speed limits of an observation to a controller's world (in place).
 
-    Nothing happens unless the observation has curvature fields. A controller whose ``plan()``
+    Nothing happens unless the observation has curvature fields, and nothing when they are all
+    0 (a straight preview limits nothing). A controller whose ``plan()``
     takes ``curvature`` gets ``world["curvature"]`` (a :class:`CurvePreview`); any other gets
     its desired speed reduced (:meth:`CurvePreview.advisory_speed`). ``ctrl.curve_settings``
     (a :class:`CurveSettings`), if set, overrides the defaults.
@@ -297,10 +298,16 @@ def add_curve_limits(ctrl: Any, field: Callable[[str], float], world: dict[str, 
     fields = _fields_of(ctrl)
     if fields is None:
         return
+    values = [field(n) for n in fields.names]
+    if not any(values):
+        # A straight preview (every bin's curvature exactly 0) limits nothing: every limit is
+        # inf, so cruise_speed and advisory_speed keep the desired speed, point_bounds and
+        # comfort_bounds give v_max and a_c (the plan without a preview, bit for bit) and
+        # admits() holds. Most traffic steps are straight; skip building the preview.
+        return
     params = getattr(ctrl, "params", None) or BusParams()
     settings = getattr(ctrl, "curve_settings", None) or CurveSettings()
-    preview = CurvePreview.from_values(fields.distances, [field(n) for n in fields.names],
-                                       params, settings)
+    preview = CurvePreview.from_values(fields.distances, values, params, settings)
     if fields.per_point:
         world["curvature"] = preview
         world["desired_speed"] = preview.cruise_speed(world["desired_speed"], field("speed"),

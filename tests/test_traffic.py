@@ -12,7 +12,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from gymnasium.utils.env_checker import check_env  # noqa: E402
-from hypothesis import given, settings  # noqa: E402
+from hypothesis import assume, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 import bus_env  # noqa: E402, F401  (registers the envs)
@@ -196,6 +196,10 @@ def test_curvature_fields_change_nothing_for_busdecel_plans() -> None:
         a = mpc.plan(11.11, 0.0, 11.11, **kw)
         b = mpc.plan(11.11, 0.0, 11.11, curvature=flat, **kw)
         assert np.array_equal(a.accel, b.accel) and a.status == b.status
+        # ... which is why add_curve_limits skips a straight preview: nothing else changes
+        assert flat.cruise_speed(11.11, a.speed[0], mpc.params) == 11.11
+        assert flat.advisory_speed(11.11, mpc.params) == 11.11
+        assert flat.admits(b, 0.3)
 
 
 @settings(max_examples=60, deadline=None)
@@ -331,3 +335,93 @@ def test_traffic_benchmark_times_both_kinds_of_action_space() -> None:
     assert r["steps_per_s"] > 0.0 and r["step_s"] == pytest.approx(0.1)
     r = timed_steps("highway-fast-v0", 2, repeats=1)
     assert r["steps_per_s"] > 0.0 and r["step_s"] == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------ traffic cars' float laws
+def _reference_act(car, action=None) -> None:
+    """TrafficCar.act through highway-env's own IDMVehicle.act (NumPy scalars)."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    if car.crashed:
+        return
+    car._events()
+    IDMVehicle.act(car)
+    if car.braking:
+        car.action["acceleration"] = min(float(car.action["acceleration"]), -car.brake_decel)
+
+
+def _reference_step(car, dt: float) -> None:
+    """TrafficCar.step through highway-env's own IDMVehicle.step (NumPy kinematics)."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    a = float(car.action.get("acceleration", 0.0))
+    if car.speed + a * dt < 0.0:
+        a = -car.speed / dt
+    car.action["acceleration"] = a
+    IDMVehicle.step(car, dt)
+    car.speed = max(car.speed, 0.0)
+    car.accel = float(car.action["acceleration"])
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), dspeed=st.floats(-8.0, 8.0), dheading=st.floats(-0.6, 0.6),
+       dlat=st.floats(-2.0, 2.0))
+def test_traffic_car_float_laws_equal_highway_env(seed: int, dspeed: float, dheading: float,
+                                                  dlat: float) -> None:
+    """TrafficCar's steering, IDM and desired gap in floats are highway-env's formulas."""
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.controller import ControlledVehicle
+
+    from bus_env.traffic_vehicles import TrafficCar
+
+    env = gym.make("BusTraffic-v0").unwrapped
+    env.reset(seed=seed)
+    cars = [v for v in env.road.vehicles if isinstance(v, TrafficCar)]
+    assume(cars)  # light random traffic may have none
+    bus = env.road.bus
+    for car in cars:
+        car.speed = max(car.speed + dspeed, 0.0)
+        car.heading += dheading
+        car.position = car.position + np.array([0.0, dlat])
+        for lane in (car.lane_index, car.target_lane_index):
+            assert car.steering_control(lane) == pytest.approx(
+                ControlledVehicle.steering_control(car, lane), rel=1e-12, abs=1e-12)
+        for ego, front in ((car, bus), (bus, car), (car, cars[0]), (car, None)):
+            if front is not None and front is not ego:
+                assert car.desired_gap(ego, front) == pytest.approx(
+                    IDMVehicle.desired_gap(car, ego, front), rel=1e-12, abs=1e-12)
+            assert car.acceleration(ego, front) == pytest.approx(
+                IDMVehicle.acceleration(car, ego, front), rel=1e-12, abs=1e-12)
+
+
+def test_traffic_episode_equals_highway_env_laws(monkeypatch) -> None:
+    """A whole episode with the float laws follows the one with highway-env's own."""
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.controller import ControlledVehicle
+
+    from bus_env.traffic_vehicles import BusVehicle, TrafficCar
+
+    def episode() -> tuple[list[dict], list[np.ndarray]]:
+        infos, cars = [], []
+        for options in ({"scenario": "brake-cutin"}, {}):  # cut-in, hard braking; random
+            env = gym.make("BusTraffic-v0", config={"time_limit": 20.0})
+            infos += run(env, lambda obs: np.array([-0.05], dtype=np.float32), seed=3,
+                         **options)
+            cars += [np.r_[v.position, v.heading, v.speed, v.lateral if v is env.unwrapped.road.bus
+                           else 0.0] for v in env.unwrapped.road.vehicles]
+        return infos, cars
+
+    fast_infos, fast_cars = episode()
+    monkeypatch.setattr(TrafficCar, "act", _reference_act)
+    monkeypatch.setattr(TrafficCar, "step", _reference_step)
+    monkeypatch.setattr(BusVehicle, "steering_control", ControlledVehicle.steering_control)
+    monkeypatch.setattr(TrafficCar, "steering_control", ControlledVehicle.steering_control)
+    monkeypatch.setattr(TrafficCar, "acceleration", IDMVehicle.acceleration)
+    monkeypatch.setattr(TrafficCar, "desired_gap", IDMVehicle.desired_gap)
+    ref_infos, ref_cars = episode()
+    assert len(fast_infos) == len(ref_infos) and len(fast_cars) == len(ref_cars) > 0
+    for a, b in zip(fast_cars, ref_cars, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+    for key in ("speed", "accel", "position", "collision"):
+        np.testing.assert_allclose([i[key] for i in fast_infos], [i[key] for i in ref_infos],
+                                   rtol=1e-9, atol=1e-9)
