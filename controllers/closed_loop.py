@@ -372,10 +372,16 @@ class ClosedLoopMPC:
         return (action[None, :] if batch else action), state
 
     def reset(self) -> None:
-        """Forget the previous plan (call at episode start)."""
+        """Forget the previous plan and the solvers' warm starts (call at episode start):
+        an episode then replays alike whatever ran before it."""
         self._last_plan = None
         self._last_time = None
         self._last_static = None
         self._offset = 0.0
         if self._predictor is not None:
             self._predictor.reset()
+        self._forget_warm_starts()
+
+    def _forget_warm_starts(self) -> None:
+        """Reset the warm starts the planner's solvers keep between plans
+        (:meth:`controllers.lexqp.LexQP.reset_warm_start`); nothing by default."""

@@ -176,6 +176,11 @@ class PessimisticPlanner:
         self.settings = settings or LexSettings()
         self._cache: dict[tuple[float, ...], tuple[AffineMotion, LexQP, np.ndarray]] = {}
 
+    def reset_warm_starts(self) -> None:
+        """Forget the solvers' warm starts (:meth:`controllers.lexqp.LexQP.reset_warm_start`)."""
+        for _, solver, _ in self._cache.values():
+            solver.reset_warm_start()
+
     def _problem(self, intervals: np.ndarray) -> tuple[AffineMotion, LexQP, np.ndarray]:
         key = tuple(np.round(intervals, 9))
         hit = self._cache.get(key)
@@ -321,6 +326,8 @@ class DefensiveMPC:
         self._prev: dict[str, tuple[float, Plan]] = {}
         self._plan_offset = 0.0
         self.optimistic_env.reset()
+        self.optimistic.reset()
+        self.pessimistic.reset_warm_starts()
         if self._predictor is not None:
             self._predictor.reset()
 

@@ -478,6 +478,27 @@ class LexQP:
     def _eq_qp(self, key: int, Z: np.ndarray, fixed: np.ndarray, M: np.ndarray) -> _LevelQP:
         return self._qp(key, lambda: 2.0 * (M @ Z).T @ (M @ Z), lambda: fixed @ Z)
 
+    def reset_warm_start(self) -> None:
+        """Forget what previous solves left as warm starts: the working sets of the
+        active-set levels and chains, and proxsuite's duals.
+
+        Every level's optimal *value* is unique, but its minimiser need not be: the
+        minimisers can form a face (the shield's policy task fixes a_1 only; the later
+        accelerations of its continuation are free within the bounds). Which point of the face
+        a solve returns depends on the warm start, and in closed loop that point is the next
+        step's guess, so an episode's trajectory would depend on the episodes solved before
+        it (measured: an ``MPCShield`` episode replayed after four others differed by up to
+        1.4 m/s^2 in acceleration). Controllers call this at every episode start, so that an
+        episode replays alike whatever ran before it.
+        """
+        for chain in self._chains.values():
+            chain.working_set = []
+        for qp in self._qps.values():
+            if isinstance(qp, _LevelQP):
+                qp._dual = np.zeros(qp.m)
+            else:
+                qp.working_set = []
+
     # ------------------------------------------------------------------ solve
     def solve(
         self,

@@ -299,6 +299,10 @@ class LexMPC(ClosedLoopMPC):
             return "at_all_cost" if obstacle_is_person else "strict"
         return self.policy
 
+    def _forget_warm_starts(self) -> None:
+        for f in self._formulations.values():
+            f.solver.reset_warm_start()
+
     # ------------------------------------------------------------------ planning
     def _formulation(self, policy: str, intervals: np.ndarray) -> _Formulation:
         key = (policy, tuple(np.round(intervals, 9)), self._accel_bounds, self._max_jerk)

@@ -539,6 +539,8 @@ class MPCShield(gym.Wrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         self._read_state(obs, info)
         self._cont = None
+        for problem in self._problems.values():  # an episode replays alike whatever ran before
+            problem.solver.reset_warm_start()
         if self._reference is not None:
             self._reference.reset()
         return obs, info

@@ -228,6 +228,22 @@ def test_results_do_not_depend_on_workers_or_chunking(local_result) -> None:
     assert _outcomes(parallel.rows) == _outcomes(local_result.rows)
 
 
+def test_an_episode_replays_alike_after_other_episodes() -> None:
+    """An episode's metrics do not depend on the episodes its worker ran before it: the
+    shield's LexQP warm starts are reset with the env (their minimisers are not unique, so a
+    warm start chose among them: seed 2000004 had 373 interventions alone and 330 after
+    four other episodes)."""
+    import dataclasses
+
+    chunk = benchmark.make_chunks(["sac+shield"], [load_suites()["sudden-obstacle"]], 5,
+                                  chunk_size=5)[0]
+    after_others = benchmark.run_chunk(chunk).metrics[-1]
+    alone = benchmark.run_chunk(dataclasses.replace(chunk, episodes=chunk.episodes[-1:]))
+    assert alone.metrics[0].seed == after_others.seed
+    assert _outcomes([dataclasses.asdict(alone.metrics[0])]) == _outcomes(
+        [dataclasses.asdict(after_others)])
+
+
 def test_ray_backend_gives_the_local_results(local_result) -> None:
     pytest.importorskip("ray")
     ray_result = _small(workers=2, chunk_size=1, backend="ray")
