@@ -41,8 +41,9 @@ NumPy (LAPACK per step): it is the reference the tests compare the chain with.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.linalg import lapack
@@ -168,14 +169,8 @@ def solve_active_set(
                 if abs(Cx[i] - bound) <= act_tol[i]:
                     candidates.append((i, side))
                     seen.add(i)
-    if len(candidates) >= _LAPACK_FACTOR_ROWS:
-        # One pivoted LAPACK QR picks the independent rows and factors them (full Q).
-        W, q0, r0 = _factor_independent(C, candidates, full=True)
-        if q0 is None:
-            q0 = r0 = _NO_FACTORS
-    else:
-        W = _independent_rows(C, candidates)
-        q0 = r0 = _NO_FACTORS
+    W, q0, r0 = _memo(cache, ("initial", tuple(candidates)),
+                      lambda: _initial_rows(C, candidates))
     # One-sided form of the finite bounds for the ratio test: G x <= h (see
     # solve_rank_one_chain); slack = h - G x is updated with every step.
     G, slack, orig, nu, where_g = _one_sided(C, lower, upper, cache)
@@ -189,6 +184,38 @@ def solve_active_set(
         int(max_iter), row_scale, 1e-10, q0, r0,
     )
     return ActiveSetResult(x, _working_rows(rows, sides, k), int(iterations), bool(converged))
+
+
+def _initial_rows(
+    C: np.ndarray, candidates: list[tuple[int, int]]
+) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray]:
+    """:func:`solve_active_set`'s initial working set from its candidates: a maximal
+    independent subset and, from ``_LAPACK_FACTOR_ROWS`` candidates on, its factors (full Q
+    and R of one pivoted LAPACK QR; else empty: the kernel factors the rows itself)."""
+    if len(candidates) >= _LAPACK_FACTOR_ROWS:
+        W, q0, r0 = _factor_independent(C, candidates, full=True)
+        if q0 is None or r0 is None:
+            return W, _NO_FACTORS, _NO_FACTORS
+        return W, q0, r0
+    return _independent_rows(C, candidates), _NO_FACTORS, _NO_FACTORS
+
+
+def _memo(cache: dict | None, key: tuple, compute: Callable[[], Any]) -> Any:
+    """``compute()``, memoised in the caller's ``cache`` (for one C) under ``key``.
+
+    For the initial working sets: consecutive solves warm-started with the previous working
+    set present the same candidates most of the time, and the selection (and factors) depend
+    on C and the candidates only; a pivoted QR of ~60 rows costs ~100 us, the lookup ~2 us.
+    """
+    if cache is None:
+        return compute()
+    memo = cache.setdefault("memo", {})
+    hit = memo.get(key)
+    if hit is None:
+        if len(memo) >= 512:
+            memo.clear()
+        hit = memo[key] = compute()
+    return hit
 
 
 def _factor(C: np.ndarray, W: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
@@ -424,7 +451,8 @@ def solve_rank_one_chain(
                 if abs(bound) <= 1e-3 * tol * (1.0 + abs(bound)):
                     candidates.append((i, side))
                     seen.add(i)
-    W, _, _ = _factor_independent(C, candidates)
+    W = _memo(cache, ("chain", tuple(candidates)),
+              lambda: _factor_independent(C, candidates)[0])
     G, slack, orig, nu, where_g = _one_sided(C, lower, upper, cache)
     orig_a, g_up, g_lo = _one_sided_index(m, orig, where_g, nu, cache)
     row_scale = _row_scale(C, cache)
