@@ -332,7 +332,8 @@ class ClosedLoopMPC:
         jerk = (float(plan.accel_at(start + self.dt)) - a_now) / self.dt
         if abs(jerk) <= ROUND_OFF_JERK:
             jerk = 0.0
-        return np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)], dtype=np.float32)
+        u = jerk / self.action_scale
+        return np.array([-1.0 if u < -1.0 else (1.0 if u > 1.0 else u)], dtype=np.float32)
 
     def predict(
         self,

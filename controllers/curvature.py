@@ -48,6 +48,7 @@ import math
 import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -86,6 +87,11 @@ class CurveSettings:
                 or m < 0.0:
             raise ValueError(f"CurveSettings.reach_margin must be a finite number >= 0, "
                              f"got {m!r}")
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
 
 
 def curvature_fields(fields: Sequence[str]) -> list[tuple[str, float]]:
@@ -148,13 +154,19 @@ class CurvePreview:
         reach = max(speed, 0.0) * params.T + self.bin_length
         return float(min(desired_speed, self.reach_limits(np.array([reach]))[0]))
 
-    @property
+    @cached_property
     def speed_limits(self) -> np.ndarray:
-        """sqrt(a_lat / |κ|) per bin (m/s; inf on straight bins)."""
+        """sqrt(a_lat / |κ|) per bin (m/s; inf on straight bins; read-only, computed once)."""
         with np.errstate(divide="ignore"):
-            return np.where(self.curvature > 0.0,
-                            np.sqrt(self.lateral_accel / np.maximum(self.curvature, 1e-300)),
-                            math.inf)
+            lim = np.where(self.curvature > 0.0,
+                           np.sqrt(self.lateral_accel / np.maximum(self.curvature, 1e-300)),
+                           math.inf)
+        return _read_only(lim)
+
+    @cached_property
+    def lowest_limit(self) -> float:
+        """The smallest speed limit of the preview (m/s; inf if it is straight)."""
+        return float(self.speed_limits.min())
 
     def limit_at(self, distance: np.ndarray | float) -> np.ndarray:
         """The speed limit (m/s) at distances ahead of the bus centre (inf beyond the preview
@@ -165,7 +177,7 @@ class CurvePreview:
         lim = self.speed_limits
         return np.where(inside, lim[np.clip(i, 0, lim.size - 1)], math.inf)
 
-    @property
+    @cached_property
     def curve_limits(self) -> np.ndarray:
         """Per bin, the smallest limit of its curve: the run of consecutive curved bins it
         belongs to (m/s; inf on straight bins). A curve's speed then holds from the start of
@@ -184,11 +196,16 @@ class CurvePreview:
                 j += 1
             lim[i:j] = lim[i:j].min()
             i = j
-        return lim
+        return _read_only(lim)
+
+    @cached_property
+    def _reach_minimum(self) -> np.ndarray:
+        """The running minimum of :attr:`curve_limits` (read-only, computed once)."""
+        return _read_only(np.minimum.accumulate(self.curve_limits))
 
     def reach_limits(self, reach: np.ndarray) -> np.ndarray:
         """The smallest curve limit of every bin starting within ``reach`` m ahead (m/s)."""
-        lim = np.minimum.accumulate(self.curve_limits)
+        lim = self._reach_minimum
         i = np.searchsorted(self.starts, np.asarray(reach, dtype=float), side="right") - 1
         return np.where(i >= 0, lim[np.clip(i, 0, lim.size - 1)], math.inf)
 
@@ -237,6 +254,12 @@ class CurvePreview:
         """Whether a plan, ``elapsed`` s into it, keeps v² |κ| within the budget at its
         remaining half points, at its own positions (plan positions are of the bus front; the
         centre moves alike)."""
+        # Every planned speed at or below the lowest limit of the preview (the common case on
+        # and off curves): admitted wherever the bus is, no positions needed.
+        v_max = max(float(plan.speed[1:-1].max(initial=0.0)),
+                    float(plan.mid_speed.max(initial=0.0)))
+        if v_max <= self.lowest_limit + tolerance:
+            return True
         t = plan.times
         pts = np.concatenate([t[1:-1], 0.5 * (t[:-1] + t[1:])])
         pts = pts[pts > elapsed + 1e-9]
@@ -307,7 +330,15 @@ def add_curve_limits(ctrl: Any, field: Callable[[str], float], world: dict[str, 
         return
     params = getattr(ctrl, "params", None) or BusParams()
     settings = getattr(ctrl, "curve_settings", None) or CurveSettings()
-    preview = CurvePreview.from_values(fields.distances, values, params, settings)
+    # Along a curve of constant radius the preview repeats from step to step: reuse it (and
+    # the limits it computed once).
+    cached = getattr(ctrl, "_curve_preview", None)
+    if (cached is not None and cached[0] == values and cached[1] is params
+            and cached[2] == settings):
+        preview = cached[3]
+    else:
+        preview = CurvePreview.from_values(fields.distances, values, params, settings)
+        ctrl._curve_preview = (values, params, settings, preview)
     if fields.per_point:
         world["curvature"] = preview
         world["desired_speed"] = preview.cruise_speed(world["desired_speed"], field("speed"),

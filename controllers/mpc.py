@@ -305,7 +305,9 @@ class LexMPC(ClosedLoopMPC):
 
     # ------------------------------------------------------------------ planning
     def _formulation(self, policy: str, intervals: np.ndarray) -> _Formulation:
-        key = (policy, tuple(np.round(intervals, 9)), self._accel_bounds, self._max_jerk)
+        # the grid rounded to 1e-9 s (a first interval from the float clock varies in its last
+        # bits), as bytes: one cheap hashable key (a tuple of 13 NumPy floats costs ~14 us)
+        key = (policy, np.round(intervals, 9).tobytes(), self._accel_bounds, self._max_jerk)
         f = self._formulations.get(key)
         if f is None:
             f = _Formulation(

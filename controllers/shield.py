@@ -378,7 +378,7 @@ class MPCShield(gym.Wrapper):
         if cfg.comfort:
             a_lim = min(a_lim, self.params.comfort_accel)
         self._stop_accel_limit = a_lim
-        self._problems: dict[tuple[float, ...], ContinuationProblem] = {}
+        self._problems: dict[bytes, ContinuationProblem] = {}
         self._reference: LexMPC | None = None
         if cfg.mode == "override":
             self._reference = LexMPC("strict", params=self.params, env=env,
@@ -394,7 +394,7 @@ class MPCShield(gym.Wrapper):
     # ------------------------------------------------------------------ internals
     def problem(self, intervals: np.ndarray) -> ContinuationProblem:
         """The cached problem of a grid structure."""
-        key = tuple(np.round(intervals, 9))
+        key = np.round(intervals, 9).tobytes()  # cheap to hash (see LexMPC._formulation)
         p = self._problems.get(key)
         if p is None:
             p = ContinuationProblem(intervals, self.params, self.config, self.max_jerk,
