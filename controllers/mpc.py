@@ -305,9 +305,11 @@ class LexMPC(ClosedLoopMPC):
 
     # ------------------------------------------------------------------ planning
     def _formulation(self, policy: str, intervals: np.ndarray) -> _Formulation:
-        # the grid rounded to 1e-9 s (a first interval from the float clock varies in its last
-        # bits), as bytes: one cheap hashable key (a tuple of 13 NumPy floats costs ~14 us)
-        key = (policy, np.round(intervals, 9).tobytes(), self._accel_bounds, self._max_jerk)
+        # intervals come from interval_grid: all T after the first, so the count and the first
+        # (rounded to 1e-9 s: from the float clock it varies in its last bits) identify them;
+        # a key of 13 rounded NumPy floats cost ~14 us per plan
+        key = (policy, intervals.size, round(float(intervals[0]), 9), self._accel_bounds,
+               self._max_jerk)
         f = self._formulations.get(key)
         if f is None:
             f = _Formulation(
