@@ -73,7 +73,7 @@ from controllers.closed_loop import ROUND_OFF_JERK
 from controllers.lexqp import Level, LexQP, LexSettings
 from controllers.motion import AffineMotion, time_to_grid_point
 from controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
-from controllers.shield_kernels import continuation_candidates
+from controllers.shield_kernels import continuation_candidates, first_certified
 
 MODES = ("project", "override")
 SAFETY_OPTIONS = ("hard", "last_resort", "off")
@@ -300,12 +300,11 @@ class ContinuationProblem:
     def certify(self, cands: np.ndarray, v0: float, a0: float, x_obs: np.ndarray
                 ) -> int:
         """Index of the first candidate column (n, J) meeting every hard row, every inequality
-        level exactly (within ``tolerance``) and v_K = 0; -1 if none. One matrix product."""
+        level exactly (within ``tolerance``) and v_K = 0; -1 if none (compiled, stopping at
+        the first certified column: :func:`controllers.shield_kernels.first_certified`)."""
         ub = self._ub0 - (self._ubv * v0 + self._uba * a0)
         ub[self._coll] += x_obs
-        ok = np.all(self._G2 @ cands <= ub[:, None], axis=0)
-        idx = np.flatnonzero(ok)
-        return int(idx[0]) if idx.size else -1
+        return int(first_certified(self._G2, np.ascontiguousarray(cands, dtype=float), ub))
 
     def candidates(self, shifted: np.ndarray, target: float, v0: float, a0: float
                    ) -> np.ndarray:
@@ -430,7 +429,8 @@ class MPCShield(gym.Wrapper):
         act = np.asarray(action, dtype=np.float32).reshape(-1)
         if act.size != 1 or not np.isfinite(act[0]):
             raise ValueError(f"action must hold exactly one finite number, got {action!r}")
-        u = float(np.clip(act[0], -1.0, 1.0))
+        u = float(act[0])
+        u = -1.0 if u < -1.0 else (1.0 if u > 1.0 else u)
         jerk = u * self.action_scale
         je = min(max(jerk, -self._phys_jerk), self._phys_jerk)
         a1 = self._a + je * self.dt

@@ -68,3 +68,24 @@ def continuation_candidates(shifted: np.ndarray, target: float, c: np.ndarray, c
             cols[:, J] = u
             J += 1
     return cols[:, :J]
+
+
+@njit(cache=True, error_model="numpy")
+def first_certified(G: np.ndarray, cands: np.ndarray, ub: np.ndarray) -> int:
+    """Index of the first column u of ``cands`` (n, J) with G u <= ub on every row, -1 if
+    none (:meth:`controllers.shield._StepProblem.certify`). Columns are tried in order and a
+    column is left at its first violated row: the first candidates usually decide, so this
+    costs a fraction of the full product G @ cands."""
+    m, n = G.shape
+    for j in range(cands.shape[1]):
+        ok = True
+        for i in range(m):
+            s = 0.0
+            for k in range(n):
+                s += G[i, k] * cands[k, j]
+            if not s <= ub[i]:
+                ok = False
+                break
+        if ok:
+            return j
+    return -1

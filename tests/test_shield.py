@@ -6,6 +6,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import bus_env  # noqa: F401  (registers BusDecel-v0)
 from bus_env.params import BusParams
@@ -88,6 +90,21 @@ def test_certificate_and_projection_agree_with_a_cold_lexqp() -> None:
         if term or trunc:
             env.reset()
     assert seen["certificate"] > 50 and seen["lexqp"] > 5
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), m=st.integers(1, 40), n=st.integers(1, 13),
+       J=st.integers(0, 12), slack=st.floats(-0.5, 2.0))
+def test_first_certified_is_the_first_column_meeting_every_row(seed: int, m: int, n: int,
+                                                               J: int, slack: float) -> None:
+    """The compiled certificate scan picks the column the full product would pick."""
+    from controllers.shield_kernels import first_certified
+
+    rng = np.random.default_rng(seed)
+    G, cands = rng.normal(size=(m, n)), rng.normal(size=(n, J))
+    ub = np.quantile(G @ cands, 0.9, axis=1) + slack if J else rng.normal(size=m)
+    ok = np.flatnonzero(np.all(G @ cands <= ub[:, None], axis=0))
+    assert first_certified(G, cands, ub) == (int(ok[0]) if ok.size else -1)
 
 
 def test_info_reward_penalty_and_executed_action() -> None:
