@@ -377,7 +377,7 @@ class MPCShield(gym.Wrapper):
         if cfg.comfort:
             a_lim = min(a_lim, self.params.comfort_accel)
         self._stop_accel_limit = a_lim
-        self._problems: dict[bytes, ContinuationProblem] = {}
+        self._problems: dict[tuple[int, float, float], ContinuationProblem] = {}
         self._reference: LexMPC | None = None
         if cfg.mode == "override":
             self._reference = LexMPC("strict", params=self.params, env=env,
@@ -392,8 +392,11 @@ class MPCShield(gym.Wrapper):
 
     # ------------------------------------------------------------------ internals
     def problem(self, intervals: np.ndarray) -> ContinuationProblem:
-        """The cached problem of a grid structure."""
-        key = np.round(intervals, 9).tobytes()  # cheap to hash (see LexMPC._formulation)
+        """The cached problem of a grid structure (``intervals`` from :func:`continuation_grid`:
+        dt, the rest of the current period if any, then full periods T)."""
+        # the count and the first two intervals identify such a grid (rounded to 1e-9 s: the
+        # rest comes from the float clock); a key of 13 rounded floats cost ~14 us per step
+        key = (intervals.size, round(float(intervals[0]), 9), round(float(intervals[1]), 9))
         p = self._problems.get(key)
         if p is None:
             p = ContinuationProblem(intervals, self.params, self.config, self.max_jerk,
