@@ -53,9 +53,10 @@ is not universal: at a few closed-loop states (e.g. v_0 = 2 m/s, 2 m from a stop
 interval 0.5 s) the minimiser at alpha' = 1e5..1e6 differs from the one at alpha >= 1e7
 (0.32 m/s^2, Clarabel on (11) agrees); such plans are ``"inaccurate"``.
 
-proxsuite, and the critical regions on top of it
--------------------------------------------------
-proxsuite is the solver of (11): every plan that is not a region hit (below) is proxsuite's,
+proxsuite, the critical regions and the region walk
+---------------------------------------------------
+proxsuite is the solver of (11) for everything the critical regions (below) cannot settle: the
+first plan on a grid, misses whose region walk fails, infeasible hard sets; its results are
 verified (and, if need be, finished exactly) here. One proxsuite ``dense.QP`` per interval grid
 (and env limits) is built once (all bounds as general rows, so that every multiplier can be
 warm-started); per solve only g, b, l, u are updated. All of them are affine in theta = (v_0,
@@ -72,23 +73,45 @@ active set (rows with nonzero multipliers, made linearly independent as by Gram-
 defines a *critical region*: the KKT solution of that active set as an affine map of theta
 (primal and multipliers), and the inequalities under which it is the minimiser: every finite
 bound of every row met (hard and soft rows alike; the equality v_K = 0 too, which the KKT
-system imposes up to round-off) and every active multiplier of the right sign. Stationarity
-and complementarity hold by construction of the map (inactive rows carry no multiplier), and
-the QP is strictly convex, so at a theta where all of those inequalities hold to
-``region_tol`` the map's value is the minimiser itself: such a *region hit* returns it without
-calling any solver (a proxsuite solve warm-started there used to confirm it in 0 iterations,
-~0.1 ms; the regions' rows already check everything that confirmation and the hard-constraint
-check covered, the latter to 1e-5 where the rows hold to 1e-9). A hit's status is the region's
-certificate (above): ``"optimal"`` or ``"inaccurate"``. Up to ``max_regions`` regions are cached
-per grid (least recently used evicted); one scan of all of them picks the least violated
-region, whose full check decides (:class:`_Regions`).
+system imposes up to round-off) and every active multiplier of the right sign (in units of
+(1 + 2 alpha') / 1000, ~200, so that ``region_tol`` = 1e-9 accepts a wrong sign of at most
+2e-7: relative to the penalty, multipliers of ~1e-6, a bus at rest asked for v_des ~ 0, would
+go unchecked). Stationarity and complementarity hold by construction of the map (inactive
+rows carry no multiplier), and the QP is strictly convex, so at a theta where all of those
+inequalities hold to ``region_tol`` the map's value is the minimiser itself: such a *region
+hit* returns it without calling any solver (a proxsuite solve warm-started there used to
+confirm it in 0 iterations, ~0.1 ms; the regions' rows already check everything that
+confirmation and the hard-constraint check covered, the latter to 1e-5 where the rows hold to
+1e-9). A hit's status is the region's certificate (above): ``"optimal"`` or ``"inaccurate"``.
+Up to ``max_regions`` regions are cached per grid (least recently used evicted); one scan of
+all of them picks the least violated region, whose full check decides (:class:`_Regions`).
 
-When no region contains theta, proxsuite's vectors are updated and it starts from the least
-violated region's primal-dual solution, then cold, each with a bounded budget (``max_iter`` x
-``max_iter_in``, <= 200 iterations); each result is verified here: the KKT system of the
-active set its multipliers indicate must reproduce it to 1e-9 and meet every optimality
-condition (its region is cached). Otherwise the result is polished exactly by the primal
-active-set method of :mod:`controllers.active_set` (:mod:`controllers.weighted_polish`:
+The maps come from the range-space form of the KKT system (H is positive definite: M = [A; C]
+H^-1 [A; C]^T is formed once per grid, an active set costs the Cholesky factor of its k x k
+block and one step of iterative refinement, :class:`controllers.weighted_polish.RegionWalk`;
+its residuals are ~1e-16 relative, those of the LU of the full KKT matrix used before ~1e-11),
+compiled with the check at theta and the storage of the region (:func:`_region_kernel`); a set
+too ill-conditioned for it (a relative Cholesky pivot below 1e-10) gets the LU.
+
+A miss (no region contains theta) is first given to the *region walk*, a parametric
+active-set method (qpOASES' online active-set strategy): from the active set of the least
+violated region, optimal at the theta_0 it was made at, it follows the segment theta_0 ->
+theta, changing the active set at each facet crossed (a slack reaching zero: its row joins; a
+multiplier reaching zero: its row leaves; a row that depends on the active ones replaces the
+one whose multiplier reaches zero first; least index among ties), up to ``walk_max_steps``
+changes. Its final active set goes through the same region computation and check at theta as
+every solver result (slacks to 1e-9, multipliers to 2e-8) and is cached; a plan whose basis
+fails the certificate is certified as the polish's are (the active-set method at the paper's
+alpha must not move it). The walk costs ~12-20 us plus ~3.5-4 us per change (compiled,
+:func:`controllers.weighted_polish.walk_kernel`), the whole miss ~0.1-0.3 ms instead of 1-4 ms.
+
+When the walk fails (a start too ill-conditioned, a dependent row with nothing to replace, the
+step bound, a result that fails the check), proxsuite's vectors are updated and it starts from
+the least violated region's primal-dual solution, then cold, each with a bounded budget
+(``max_iter`` x ``max_iter_in``, <= 200 iterations); each result is verified here: the KKT
+system of the active set its multipliers indicate must reproduce it to 1e-9 and meet every
+optimality condition (its region is cached). Otherwise the result is polished exactly by the
+primal active-set method of :mod:`controllers.active_set` (:mod:`controllers.weighted_polish`:
 projection onto the hinted hard rows, an elastic variable for what remains, so any iterate is a
 valid start), whose working set defines the region that is cached. Only when that fails without
 proving the hard set infeasible does proxsuite continue from its previous result with
@@ -97,13 +120,19 @@ system to ``feasibility_tol``, or stationarity and complementarity residuals dir
 proxsuite's own status is never trusted and its infeasibility detection is switched off (it
 flags feasible problems of this family).
 
-Measured on this 2-core machine (shared with other jobs): ``python -m evaluation.perf mpc``
-(1000 random states, ~94 % region hits) median 0.33 -> 0.07-0.09 ms per plan (a hit ~0.05-0.1
-ms, of which the region scan ~25 us); the misses (~6 %: proxsuite from the nearest region,
-~2 ms, or proxsuite + polish, ~4 ms) make the p99, 4-5 ms. In closed loop
-(``evaluation.benchmark`` paper, sudden-obstacle, red-light suites, 6 episodes each) the
-decision time has median 0.13-0.16 ms (most decisions follow the previous plan) and p99 5-6 ms
-(misses, the first plan on a new grid).
+Measured on this 2-core machine (shared with other jobs, load ~1-2.5): ``python -m
+evaluation.perf mpc`` (1000 random states, ~94 % region hits): median 0.037-0.06 ms per plan
+(a hit ~35 us, of which the region scan ~17 us and the plan ~13 us). The misses (6.3 %, first
+visits of 63 regions) were proxsuite from the nearest region (~1.4 ms) or proxsuite + polish
+(2-4 ms), p99 2.1-3.2 ms (55-60x the median); the region walk now settles all of them (seeds
+0-2): 0.11-0.12 ms median, 0.12-0.14 ms mean (a walk of ~5 changes on average; ~25-30 of them
+for the first misses, when few regions are cached, ~0.2-0.3 ms), p99 0.15-0.18 ms alone in a
+process (4.1-4.8x the median) and 0.19-0.30 ms (4.3-6x; once 9.8x under a load spike) in
+the benchmark's own run, after LexMPC's: under 5x in about half of those runs only.
+In closed loop (``evaluation.benchmark`` paper, red-light, sudden-obstacle suites, 6 episodes
+each) the decision time has median 0.02-0.03 ms (most decisions follow the previous plan)
+and p99 0.3-0.45 ms (was 2.2-3.9 ms): what remains above that are the first plans on each new
+grid (no region to walk from: proxsuite) and walks that fail (proxsuite as before).
 
 Failures
 --------
@@ -125,15 +154,220 @@ from typing import Any
 
 import numpy as np
 import proxsuite
+from numba import njit
 
 from bus_env.params import BusParams
 from controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
 from controllers.motion import AffineMotion, interval_grid
 from controllers.mpc import LexMPC
 from controllers.plan import Plan
-from controllers.weighted_polish import ElasticPolish
+from controllers.weighted_polish import (
+    WALK_OK,
+    ElasticPolish,
+    RegionWalk,
+    kkt_kernel,
+    walk_kernel,
+)
 
 _PQP = proxsuite.proxqp
+
+#: Region check results (:func:`_region_kernel`).
+_REJECT, _ACCEPT, _ACCEPT_CACHE, _ILL_CONDITIONED = 0, 1, 2, 3
+
+
+@njit(cache=True, error_model="numpy")
+def _scan_insert(buf: np.ndarray, sizes: np.ndarray, starts: np.ndarray, count: int, r: int,
+                 block: np.ndarray, const_tol: float) -> tuple[float, int]:
+    """Region r's scan rows (:class:`_Regions`) from its rows ``block`` (n_check x p).
+
+    The theta-dependent rows (some |coefficient| of theta's first p - 1 entries above
+    const_tol) go, transposed, into columns [starts[r], starts[r] + sizes[r]) of buf, the
+    later regions' columns moved to make room; a region without any gets one row that never
+    binds (0, .., 0, inf). Updates sizes and starts (of regions 0..count - 1) and returns the
+    minimum of the constant rows' values (inf: none) and the number of columns in use.
+    """
+    n_check, p = block.shape
+    varies = np.zeros(n_check, dtype=np.bool_)
+    nvar = 0
+    cmin = np.inf
+    for i in range(n_check):
+        for c in range(p - 1):
+            if abs(block[i, c]) > const_tol:
+                varies[i] = True
+                break
+        if varies[i]:
+            nvar += 1
+        else:
+            cmin = min(cmin, block[i, p - 1])
+    start = 0
+    for i in range(r):
+        start += sizes[i]
+    total = 0
+    for i in range(count):
+        total += sizes[i]
+    end = start + sizes[r]
+    new = max(nvar, 1)
+    shift = new - sizes[r]
+    for c in range(p):  # move the later regions' columns (rows of buf are contiguous)
+        row = buf[c]
+        if shift > 0:
+            for col in range(total - 1, end - 1, -1):
+                row[col + shift] = row[col]
+        elif shift < 0:
+            for col in range(end, total):
+                row[col + shift] = row[col]
+    if nvar == 0:
+        for c in range(p - 1):
+            buf[c, start] = 0.0
+        buf[p - 1, start] = np.inf
+    else:
+        rows = np.flatnonzero(varies)
+        for c in range(p):  # row by row of buf: contiguous writes
+            row = buf[c]
+            for n in range(nvar):
+                row[start + n] = block[rows[n], c]
+    sizes[r] = new
+    acc = 0
+    for i in range(count):
+        starts[i] = acc
+        acc += sizes[i]
+    return cmin, total + shift
+
+
+@njit(cache=True, error_model="numpy")
+def _region_kernel(kkt: tuple, pivot_tol: float, have_maps: bool, W_C: np.ndarray,
+                   W_B: np.ndarray, X: np.ndarray, Lam: np.ndarray, act: np.ndarray,
+                   side: np.ndarray, th: np.ndarray, zscale: float, mult_unit: float,
+                   z: np.ndarray, slack_tol: float, mult_tol: float, W: np.ndarray,
+                   exact: np.ndarray, store: tuple, r: int, count: int, const_tol: float,
+                   L0: np.ndarray) -> tuple[int, bool, float, int]:
+    """The region of an active set, its check at theta and its storage in the cache
+    (:meth:`_WeightedQP._region_of`).
+
+    act, side: the active rows of [A; C] (act[0] = 0, the equality) and their sides (+1
+    upper, -1 lower). X (nz x (p + 1)), Lam (k x (p + 1)): the KKT maps of theta and, last
+    column, their derivatives with respect to the penalty scale: given (have_maps) or
+    computed here by :func:`controllers.weighted_polish.kkt_kernel` from kkt (with the
+    Cholesky factor L0 when it is known; result ``_ILL_CONDITIONED`` when it declines).
+    Writes the region's rows W (the primal rows W_C X - W_B, then sign * Lam[1:] /
+    mult_unit) and exact = X theta. Returns (result, certified, const_min, total):
+    ``_REJECT`` when a map is not finite, a primal row is below -slack_tol or a multiplier
+    row below -mult_tol at theta, or exact is more than 1e-4 from z (z empty: not checked);
+    else ``_ACCEPT_CACHE`` when every row holds to 1e-7 (then, when r >= 0, the region is
+    written into slot r of the cache's arrays ``store`` = (W, X, Y, scan buffer, sizes,
+    starts; :class:`_Regions`, which holds ``count`` regions with it) and its scan rows
+    inserted), ``_ACCEPT`` otherwise. certified: dX = 0 and the multiplier derivatives of
+    the right signs (module docstring). const_min, total: :func:`_scan_insert`'s (inf and 0
+    when nothing was stored).
+    """
+    if not have_maps and not kkt_kernel(kkt, act, side, pivot_tol, X, Lam, L0):
+        return _ILL_CONDITIONED, False, np.inf, 0
+    nz, q = X.shape
+    p = q - 1
+    k = Lam.shape[0]
+    ns = W_C.shape[0]
+    used = np.zeros(p, dtype=np.bool_)
+    for i in range(nz):
+        for c in range(q):
+            v = X[i, c]
+            if not math.isfinite(v):
+                return _REJECT, False, np.inf, 0
+            if c < p and v != 0.0:
+                used[c] = True
+    for i in range(k):
+        for c in range(q):
+            if not math.isfinite(Lam[i, c]):
+                return _REJECT, False, np.inf, 0
+    # W's primal rows from the columns of X that are not zero (the positions of obstacles
+    # whose rows are inactive are).
+    cols = np.flatnonzero(used)
+    nc = cols.shape[0]
+    Xc = np.empty((nz, nc))
+    for i in range(nz):
+        for cc in range(nc):
+            Xc[i, cc] = X[i, cols[cc]]
+    WXc = W_C @ Xc
+    for i in range(ns):
+        for c in range(p):
+            W[i, c] = -W_B[i, c]
+        for cc in range(nc):
+            W[i, cols[cc]] += WXc[i, cc]
+    for i in range(1, k):
+        f = side[i] / mult_unit
+        for c in range(p):
+            W[ns + i - 1, c] = f * Lam[i, c]
+    exact[:] = np.ascontiguousarray(X[:, :p]) @ th  # as a region hit computes it
+    wt = W @ th
+    min_s, min_m = np.inf, 0.0
+    for i in range(ns):
+        min_s = min(min_s, wt[i])
+    for i in range(ns, ns + k - 1):
+        min_m = min(min_m, wt[i])
+    if min_s < -slack_tol or min_m < -mult_tol:
+        return _REJECT, False, np.inf, 0
+    if z.shape[0] > 0:
+        for i in range(nz):
+            if abs(exact[i] - z[i]) > 1e-4:
+                return _REJECT, False, np.inf, 0
+    big, dmax = 0.0, 0.0
+    for i in range(nz):
+        big = max(big, abs(exact[i]))
+        dmax = max(dmax, abs(X[i, p]))
+    certified = dmax <= 1e-7 * (1.0 + big)
+    for i in range(1, k):
+        if side[i] * Lam[i, p] < -1e-9 * zscale:
+            certified = False
+    if min(min_s, min_m) < -1e-7:
+        return _ACCEPT, certified, np.inf, 0
+    if r < 0:
+        return _ACCEPT_CACHE, certified, np.inf, 0
+    W_all, X_all, Y_all, buf, sizes, starts = store
+    block = W_all[r]
+    nw = ns + k - 1
+    block[:nw] = W[:nw]
+    block[nw:] = 0.0
+    Xr = X_all[r]
+    for i in range(nz):
+        for c in range(p):
+            Xr[i, c] = X[i, c]
+    Yr = Y_all[r]
+    Yr[:] = 0.0
+    for i in range(k):
+        for c in range(p):
+            Yr[act[i], c] = Lam[i, c]
+    cmin, total = _scan_insert(buf, sizes, starts, count, r, block, const_tol)
+    return _ACCEPT_CACHE, certified, cmin, total
+
+
+@njit(cache=True, error_model="numpy")
+def _walk_region_kernel(M: np.ndarray, Dt: np.ndarray, lfin: np.ndarray, ufin: np.ndarray,
+                        mult_unit: float, act0: np.ndarray, side0: np.ndarray, th0: np.ndarray,
+                        th: np.ndarray, max_steps: int, pivot_tol: float, kkt: tuple,
+                        W_C: np.ndarray, W_B: np.ndarray, zscale: float, slack_tol: float,
+                        mult_tol: float, store: tuple, r: int, count: int, const_tol: float,
+                        ) -> tuple:
+    """The region walk (:func:`controllers.weighted_polish.walk_kernel`) and, when it ends,
+    its final active set's region and check at th (:func:`_region_kernel`, with the walk's
+    Cholesky factor), in one call (:meth:`_WeightedQP._walk`).
+
+    Returns (walk status, steps, act, side, result, certified, const_min, total, exact); the
+    last five are :func:`_region_kernel`'s (result ``_REJECT`` when the walk failed).
+    """
+    nz, q = kkt[6].shape  # Z0: nz x (p + 1)
+    p = q - 1
+    status, act, side, steps, L = walk_kernel(M, Dt, lfin, ufin, mult_unit, nz, act0, side0,
+                                              th0, th, max_steps, pivot_tol)
+    k = act.shape[0]
+    exact = np.empty(nz)
+    if status != WALK_OK:
+        return status, steps, act, side, _REJECT, False, np.inf, 0, exact
+    X = np.empty((nz, q))
+    Lam = np.empty((k, q))
+    W = np.empty((W_C.shape[0] + k - 1, p))
+    result, certified, cmin, total = _region_kernel(
+        kkt, pivot_tol, False, W_C, W_B, X, Lam, act, side, th, zscale, mult_unit,
+        np.zeros(0), slack_tol, mult_tol, W, exact, store, r, count, const_tol, L)
+    return status, steps, act, side, result, certified, cmin, total, exact
 
 
 @dataclass(frozen=True)
@@ -152,12 +386,15 @@ class WeightedSettings:
             residual above ``stall_residual`` (m/s, m/s^2) leaves it to the fallback at once.
         max_regions: critical regions (active sets) cached per interval grid (0: none).
         region_tol: a region contains theta when its inequalities hold to this (m, m/s,
-            m/s^2; multipliers relative to the penalty).
+            m/s^2; multipliers in units of (1 + 2 alpha') / 1000, module docstring).
         feasibility_tol: a result is accepted when it meets the hard constraints to this
             (m/s, m/s^2); otherwise the next attempt, finally the fallback, takes over.
         polish_max_iter: bound on the active-set changes of the exact polish.
         elastic: penalty of the polish's elastic variable, relative to 1 + 2 alpha' (it must
             exceed the sum of the hard rows' multipliers).
+        walk_max_steps: bound on the active-set changes of the region walk that settles a
+            region miss from the least violated cached region (0: no walk, every miss goes
+            to proxsuite).
     """
 
     penalty: float = 1.0e5
@@ -172,6 +409,7 @@ class WeightedSettings:
     feasibility_tol: float = 1e-5
     polish_max_iter: int = 200
     elastic: float = 1e5
+    walk_max_steps: int = 40
 
     def __post_init__(self) -> None:
         for name in ("penalty", "eps_abs", "region_tol", "feasibility_tol", "stall_residual",
@@ -182,7 +420,7 @@ class WeightedSettings:
                     f"WeightedSettings.{name} must be a positive number, got {value!r}"
                 )
         for name in ("max_iter", "max_iter_in", "long_max_iter", "long_max_iter_in",
-                     "max_regions", "polish_max_iter"):
+                     "max_regions", "polish_max_iter", "walk_max_steps"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"WeightedSettings.{name} must be an int >= 0, got {value!r}")
@@ -200,7 +438,8 @@ class _Regions:
     active set, which vanish, the zero padding and constant rows are folded into one constant
     per region), so it holds only the theta-dependent rows, about half of them, transposed
     (one contiguous pass; float64, so that the scan's minima are the checks' own values up
-    to round-off and the least violated region is the one picked).
+    to round-off and the least violated region is the one picked). Each region also keeps
+    the theta it was made at and its active set: the start of the region walk of a miss.
     """
 
     #: |coefficient| (per unit of theta) below which a row counts as constant for the scan.
@@ -211,20 +450,31 @@ class _Regions:
         self.n_check = n_check
         self.p = p
         self.count = 0
-        self.W = np.zeros((capacity, n_check, p))  # checks, W[r] theta >= 0 inside
-        self.X = np.zeros((capacity, nz, p))
-        self.Y = np.zeros((capacity, ndual, p))
+        # np.full, not np.zeros: the memory is written now, so that a region's first store
+        # does not pay the page faults (~20 us per region).
+        self.W = np.full((capacity, n_check, p), 0.0)  # checks, W[r] theta >= 0 inside
+        self.X = np.full((capacity, nz, p), 0.0)
+        self.Y = np.full((capacity, ndual, p), 0.0)
         self.certified = np.zeros(capacity, dtype=bool)
         self.last_hit = np.zeros(capacity, dtype=np.int64)
+        # Where each region was made and its active set (rows of [A; C], row 0 the equality;
+        # sides +1 upper, -1 lower, 0 the equality): the start of the region walk. nact = 0:
+        # none stored.
+        self.theta0 = np.zeros((capacity, p))
+        self.act = np.zeros((capacity, nz), dtype=np.int64)
+        self.side = np.zeros((capacity, nz), dtype=np.int64)
+        self.nact = np.zeros(capacity, dtype=np.intp)
         self.clock = 0
         # The scan: theta-dependent rows of every region, transposed, regions in order, in a
         # buffer allocated once (columns [starts[r], starts[r] + sizes[r]) are region r's);
         # and the minimum of each region's constant rows.
-        self._buf = np.zeros((p, max(capacity * n_check, 1)))
+        self._buf = np.full((p, max(capacity * n_check, 1)), 0.0)
         self._sizes = np.zeros(capacity, dtype=np.intp)
-        self._starts = np.zeros(0, dtype=np.intp)
+        self._starts_buf = np.zeros(capacity, dtype=np.intp)
+        self._starts = self._starts_buf[:0]
         self._scan_t = self._buf[:, :0]
         self._const_min = np.zeros(capacity)
+        self.store = (self.W, self.X, self.Y, self._buf, self._sizes, self._starts_buf)
 
     def find(self, theta: np.ndarray, tol: float) -> tuple[int, bool]:
         """The region containing theta (or the least violated one) and whether it contains it.
@@ -244,39 +494,52 @@ class _Regions:
             self.last_hit[r] = self.clock
         return r, inside
 
-    def add(self, W: np.ndarray, X: np.ndarray, Y: np.ndarray, certified: bool) -> None:
+    def slot(self) -> tuple[int, int]:
+        """Where the next region goes (the least recently used one's place when full; -1:
+        no cache) and how many regions there are then."""
         if self.capacity == 0:
-            return
+            return -1, 0
         if self.count < self.capacity:
-            r = self.count
-            self.count += 1
-        else:
-            r = int(self.last_hit.argmin())  # least recently used
+            return self.count, self.count + 1
+        return int(self.last_hit.argmin()), self.count
+
+    def add(self, W: np.ndarray, X: np.ndarray, Y: np.ndarray, certified: bool,
+            theta: np.ndarray | None = None, act: np.ndarray | None = None,
+            side: np.ndarray | None = None) -> None:
+        """Cache a region (replacing the least recently used one when full); theta, act,
+        side: where it was made and its active set, the region walk's start.
+        (:meth:`_WeightedQP._region_of` writes its regions with its check, then commits.)"""
+        r, count = self.slot()
+        if r < 0:
+            return
         block = self.W[r]
         block[:] = 0.0
         block[: len(W)] = W
         self.X[r] = X
         self.Y[r] = Y
+        # Scan rows: the theta-dependent ones; the others (zero padding included) are constant.
+        const_min, total = _scan_insert(self._buf, self._sizes, self._starts_buf, count, r,
+                                        block, self._CONST)
+        self.commit(r, certified, theta, act, side, const_min, total)
+
+    def commit(self, r: int, certified: bool, theta: np.ndarray | None, act: np.ndarray | None,
+               side: np.ndarray | None, const_min: float, total: int) -> None:
+        """Region r (from :meth:`slot`) has been written (W, X, Y, its scan rows): record it."""
+        if r == self.count:
+            self.count += 1
         self.certified[r] = certified
+        if theta is not None and act is not None and side is not None:
+            self.theta0[r] = theta
+            self.act[r, : len(act)] = act
+            self.side[r, : len(act)] = side
+            self.nact[r] = len(act)
+        else:
+            self.nact[r] = 0
         self.clock += 1
         self.last_hit[r] = self.clock
-        # Scan rows: the theta-dependent ones; the others (zero padding included) are constant.
-        varies = np.abs(block[:, :-1]).max(axis=1) > self._CONST
-        rows = block[varies]
-        if len(rows) == 0:  # a row that never binds keeps the region's segment non-empty
-            rows = np.zeros((1, self.p))
-            rows[0, -1] = np.inf
-        self._const_min[r] = np.min(block[~varies, -1], initial=np.inf)
-        sizes = self._sizes
-        start = int(sizes[:r].sum())
-        end, total = start + int(sizes[r]), int(sizes[: self.count].sum())
-        shift = len(rows) - int(sizes[r])
-        if shift and end < total:  # move the later regions' rows (numpy handles the overlap)
-            self._buf[:, end + shift : total + shift] = self._buf[:, end:total]
-        self._buf[:, start : start + len(rows)] = rows.T
-        sizes[r] = len(rows)
-        self._starts = np.concatenate([[0], np.cumsum(sizes[: self.count - 1])]).astype(np.intp)
-        self._scan_t = self._buf[:, : total + shift]
+        self._const_min[r] = const_min
+        self._starts = self._starts_buf[: self.count]
+        self._scan_t = self._buf[:, :total]
 
 
 class _WeightedQP:
@@ -454,9 +717,27 @@ class _WeightedQP:
         qs.initial_guess = _PQP.InitialGuess.NO_INITIAL_GUESS
         self.qp = qp
         self.initialised = False
+        self.walk_failures = 0  # misses the region walk left to proxsuite
+        self.last_walk: tuple[int, int] | None = None  # (status, steps) of the last walk
         n_check = int(self.lfin.sum() + self.ufin.sum()) + 2 + nz + 1
         self.regions = _Regions(s.max_regions, n_check, nz, 1 + m_in, p)
         self.zscale = 1.0 + 2.0 * max(self.alpha_s, self.beta_s)
+        # A region's primal rows, one product: [sigma C_rows; A; -A] X - [sigma bounds; B; -B]
+        # (every finite lower bound, sigma = +1, then every finite upper bound, sigma = -1).
+        lfi, ufi = np.flatnonzero(self.lfin), np.flatnonzero(self.ufin)
+        self.W_C = np.vstack([self.C[lfi], -self.C[ufi], self.A, -self.A])
+        self.W_B = np.vstack([Lm[lfi], -Um[ufi], B, -B])
+        self._no_z = np.zeros(0)
+        self._no_L = np.zeros((0, 0))
+        self.walker = RegionWalk(H, self.A, B, self.C, Lm, Um, self.lfin, self.ufin, G,
+                                 self.dg, self.zscale)
+        # Load the compiled walk now (once per process it costs ~10-50 ms), not at the first
+        # miss: a walk of no step from the equality alone, nothing stored.
+        w, one = self.walker, np.zeros(1, dtype=np.int64)
+        _walk_region_kernel(w.M, w.Dt, w.lfin, w.ufin, w.mult_unit, one, one, np.zeros(p),
+                            np.zeros(p), 0, w.pivot_tol, w.kkt, self.W_C, self.W_B,
+                            self.zscale, 1e-9, 1e-10, self.regions.store, -1, 0,
+                            self.regions._CONST)
         obstacle_rows = np.flatnonzero(self.kinds == "obstacle")
         self.polisher = ElasticPolish(
             H, self.A, self.C, np.isin(self.kinds, ("speed", "accel", "jerk")), self.lfin,
@@ -483,7 +764,8 @@ class _WeightedQP:
         ``"inaccurate"`` (hard constraints met, optimality not verified or not certified) or
         ``"failed"`` (z is None: no finite point meeting the hard constraints).
         source: ``"region"`` (theta in a cached critical region: its exact KKT solution, no
-        solver call), ``"near"`` (proxsuite warm-started from the least violated region),
+        solver call), ``"walk"`` (the region walk from the least violated region settled the
+        miss, no solver call), ``"near"`` (proxsuite warm-started from the least violated region),
         ``"cold"``, ``"polish"`` (a truncated proxsuite solve finished by the active-set method)
         or ``"long"``.
         """
@@ -494,7 +776,13 @@ class _WeightedQP:
             # inequalities hold at theta: the minimiser (module docstring). No solver call.
             return (regions.X[r] @ th, "optimal" if regions.certified[r] else "inaccurate",
                     "region")
-        # A miss: proxsuite solves (11); its vectors are brought up to date only here.
+        if r >= 0 and self.settings.walk_max_steps > 0 and regions.nact[r] > 0:
+            # A miss: the region walk from the least violated region, verified at theta.
+            exact, certified = self._walk(r, th)
+            if exact is not None:
+                return exact, ("optimal" if certified else "inaccurate"), "walk"
+            self.walk_failures += 1
+        # proxsuite solves (11); its vectors are brought up to date only here.
         g, b, l, u = self.vectors(th)
         qp = self.qp
         if not self.initialised:
@@ -603,14 +891,22 @@ class _WeightedQP:
                 or not self._feasible(zp, b, l, u, tol=1e-9)):
             return None, False
         if not certified:
-            # A degenerate vertex: the basis' derivative test is inconclusive. The set of
-            # penalty scales at which zp is optimal is an interval (the KKT conditions are
-            # linear in the scale and the multipliers), so zp optimal at the paper's alpha,
-            # beta as well certifies it for (11): the active-set method from zp must not move.
-            g_paper = g + (self.params.alpha / self.alpha_s - 1.0) * self.dg
-            certified = self.polisher.stays_optimal(zp, rows, upper, g_paper, b, l, u,
-                                                    self.settings.polish_max_iter)
+            certified = self._stays_optimal_for_11(zp, rows, upper, g, b, l, u)
         return zp, certified
+
+    def _stays_optimal_for_11(self, z: np.ndarray, rows: Any, upper: Any, g: np.ndarray,
+                              b: np.ndarray, l: np.ndarray, u: np.ndarray) -> bool:
+        """The certificate for a point whose basis fails the derivative test.
+
+        A degenerate vertex: the basis' derivative test is inconclusive. The set of penalty
+        scales at which z is optimal is an interval (the KKT conditions are linear in the
+        scale and the multipliers), so z optimal at the paper's alpha, beta as well certifies
+        it for (11): the active-set method from z (feasible, working set rows, upper) must not
+        move.
+        """
+        g_paper = g + (self.params.alpha / self.alpha_s - 1.0) * self.dg
+        return self.polisher.stays_optimal(z, rows, upper, g_paper, b, l, u,
+                                           self.settings.polish_max_iter)
 
     def _add_region(self, z: np.ndarray, dual: np.ndarray, th: np.ndarray, l: np.ndarray,
                     u: np.ndarray, slack_tol: float | None = None
@@ -666,22 +962,13 @@ class _WeightedQP:
                 sides.append(bool(up))
         return np.array(rows, dtype=int), np.array(sides, dtype=bool)
 
-    def _region(self, cand: np.ndarray, upper: np.ndarray, th: np.ndarray, z: np.ndarray,
-                slack_tol: float) -> tuple[np.ndarray | None, bool]:
-        """The exact KKT solution of an active set at theta, verified, and its certificate.
-
-        cand, upper: candidate active rows of C (in order of preference) and their sides
-        (True: upper bound); a linearly independent subset, with the equality, is the active
-        set. Returns (exact solution or None, certified) as :meth:`_add_region`; the region is
-        cached when its inequalities hold to 1e-7 at theta. slack_tol: the inactive rows'
-        slacks accepted at theta (m, m/s, m/s^2).
-        """
+    def _kkt_lu(self, rows_a: np.ndarray, sides_a: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The KKT maps of an active set by one LU of the full KKT matrix (p + 1 right-hand
+        sides: theta's columns and the penalty scale), for the sets too ill-conditioned for
+        the range-space method of :meth:`RegionWalk.maps` (same output)."""
         nz, p = self.nz, self.p
-        rows_a, sides_a = self._independent(np.asarray(cand, dtype=int),
-                                            np.asarray(upper, dtype=bool))
-        rows = rows_a.tolist()
-        E = np.vstack([self.A, self.C[rows_a]]) if rows else self.A
-        rhs = np.vstack([self.B, np.where(sides_a[:, None], self.Um[rows_a], self.Lm[rows_a])])
+        E = np.vstack([self.A, self.C[rows_a]])
         ne = E.shape[0]
         KKT = np.zeros((nz + ne, nz + ne))
         KKT[:nz, :nz] = self.H
@@ -689,50 +976,113 @@ class _WeightedQP:
         KKT[nz:, :nz] = E
         RHS = np.zeros((nz + ne, p + 1))
         RHS[:nz, :p] = -self.G
-        RHS[nz:, :p] = rhs
+        RHS[nz, :p] = self.B[0]
+        RHS[nz + 1 :, :p] = np.where(sides_a[:, None], self.Um[rows_a], self.Lm[rows_a])
         RHS[:nz, p] = -self.dg
         try:
             S = np.linalg.solve(KKT, RHS)
         except np.linalg.LinAlgError:
+            return None
+        return S[:nz], S[nz:]
+
+    def _region(self, cand: np.ndarray, upper: np.ndarray, th: np.ndarray,
+                z: np.ndarray | None, slack_tol: float) -> tuple[np.ndarray | None, bool]:
+        """The exact KKT solution of an active set at theta, verified, and its certificate.
+
+        cand, upper: candidate active rows of C (in order of preference) and their sides
+        (True: upper bound); a linearly independent subset, with the equality, is the active
+        set. Returns (exact solution or None, certified) as :meth:`_add_region`; the region is
+        cached when its inequalities hold to 1e-7 at theta. slack_tol: the inactive rows'
+        slacks accepted at theta (m, m/s, m/s^2). z: the approximate solution the set came
+        from (its distance to the exact one is checked), or None.
+        """
+        rows_a, sides_a = self._independent(np.asarray(cand, dtype=int),
+                                            np.asarray(upper, dtype=bool))
+        k = len(rows_a)
+        act = np.empty(k + 1, dtype=np.int64)
+        act[0] = 0
+        act[1:] = rows_a + 1
+        side = np.empty(k + 1, dtype=np.int64)
+        side[0] = 0
+        side[1:] = np.where(sides_a, 1, -1)
+        return self._region_of(act, side, th, z, slack_tol)
+
+    def _region_of(self, act: np.ndarray, side: np.ndarray, th: np.ndarray,
+                   z: np.ndarray | None, slack_tol: float, mult_tol: float = 1e-9,
+                   L: np.ndarray | None = None) -> tuple[np.ndarray | None, bool]:
+        """:meth:`_region` for an independent active set given as rows of [A; C] (act[0] = 0,
+        the equality) with sides (+1 upper, -1 lower, 0 the equality). mult_tol: the wrong
+        sign accepted on an active multiplier at theta, in the regions' unit of multipliers,
+        (1 + 2 alpha') / 1000 (1e-9: 2e-7 for alpha' = 1e5). L: the Cholesky factor of the
+        set's M[act, act] when known (the walk's).
+
+        The KKT maps come from the range-space method (:meth:`RegionWalk.maps`: Cholesky of
+        the k x k Schur complement, one refinement step), or from an LU of the full KKT
+        matrix for a set too ill-conditioned for it.
+        """
+        p = self.p
+        k = len(act) - 1
+        X = np.empty((self.nz, p + 1))
+        Lam = np.empty((k + 1, p + 1))
+        # The region: every finite side's slack >= 0, the equality (both ways; zero up to
+        # round-off: the KKT system imposes v_K = 0), the multiplier signs; its check at
+        # theta and the certificate (z and the active set stay optimal for every larger
+        # penalty scale). A KKT point of the active set that meets every condition at theta
+        # is the minimiser. Slacks within slack_tol are accepted (a degenerate stop, v = 0
+        # at several half-points, may leave one dependent row at -1e-6 with the chosen
+        # basis); only regions valid to 1e-7 at their own theta are cached.
+        W = np.empty((self.W_C.shape[0] + k, p))
+        exact = np.empty(self.nz)
+        zz = self._no_z if z is None else z
+        w, regions = self.walker, self.regions
+        r, count = regions.slot()
+        args = (self.W_C, self.W_B, X, Lam, act, side, th, self.zscale, w.mult_unit, zz,
+                slack_tol, mult_tol, W, exact, regions.store, r, count, regions._CONST,
+                self._no_L if L is None else L)
+        result, certified, const_min, total = _region_kernel(w.kkt, w.pivot_tol, False, *args)
+        if result == _ILL_CONDITIONED:
+            maps = self._kkt_lu(act[1:] - 1, side[1:] > 0)
+            if maps is None:
+                return None, False
+            X[:], Lam[:] = maps
+            result, certified, const_min, total = _region_kernel(w.kkt, w.pivot_tol, True,
+                                                                 *args)
+        if result == _REJECT:
             return None, False
-        if not np.all(np.isfinite(S)):
+        if result == _ACCEPT_CACHE and r >= 0:
+            regions.commit(r, certified, th, act, side, const_min, total)
+        return exact, certified
+
+    def _walk(self, r: int, th: np.ndarray) -> tuple[np.ndarray | None, bool]:
+        """A region miss settled by the region walk from region r (module docstring).
+
+        The walk follows the segment from the theta region r was made at to th, changing the
+        active set one facet at a time; its final set is checked at th exactly as every
+        solver result (:meth:`_region`, slacks to 1e-9). Returns (exact solution or None,
+        certified); None when the walk failed or its result did not pass.
+        """
+        regions, w = self.regions, self.walker
+        k = int(regions.nact[r])
+        slot, count = regions.slot()
+        # The walk and the check of its result (as _region_of's), compiled in one call.
+        status, steps, act, side, result, certified, const_min, total, exact = (
+            _walk_region_kernel(
+                w.M, w.Dt, w.lfin, w.ufin, w.mult_unit, regions.act[r, :k],
+                regions.side[r, :k], regions.theta0[r], th, self.settings.walk_max_steps,
+                w.pivot_tol, w.kkt, self.W_C, self.W_B, self.zscale, 1e-9, 1e-10,
+                regions.store, slot, count, regions._CONST))
+        self.last_walk = (int(status), int(steps))
+        if status != WALK_OK or result == _REJECT:
             return None, False
-        Xmap, Lam = S[:nz, :p], S[nz:, :p]
-        dX, dLam = S[:nz, p], S[nz:, p]
-        sign = np.where(sides_a, 1.0, -1.0)
-        # The region: every finite side's slack >= 0, the equality, the multiplier signs.
-        CX = self.C @ Xmap
-        eq = self.A @ Xmap - self.B  # zero up to round-off: the KKT system imposes v_K = 0
-        W = np.vstack([
-            CX[self.lfin] - self.Lm[self.lfin],
-            self.Um[self.ufin] - CX[self.ufin],
-            eq,
-            -eq,
-            (sign[:, None] * Lam[1:]) / self.zscale,
-        ])
-        Y = np.zeros((1 + self.m, p))
-        Y[0] = Lam[0]
-        Y[1 + rows_a] = Lam[1:]
-        # Certificate: z and the active set stay optimal for every larger penalty scale.
-        certified = bool(
-            np.max(np.abs(dX), initial=0.0) <= 1e-7 * (1.0 + np.max(np.abs(Xmap @ th)))
-            and np.all(sign * dLam[1:] >= -1e-9 * self.zscale)
-        )
-        exact = Xmap @ th
-        # A KKT point of the active set that meets every condition at theta is the minimiser.
-        # Slacks within feasibility_tol are accepted (a degenerate stop, v = 0 at several
-        # half-points, may leave one dependent row at -1e-6 with the chosen basis); only
-        # regions valid to 1e-7 at their own theta are cached.
-        wt = W @ th
-        n_slack = W.shape[0] - len(rows)
-        if (
-            np.min(wt[:n_slack], initial=0.0) < -slack_tol
-            or np.min(wt[n_slack:], initial=0.0) < -1e-7
-            or np.max(np.abs(exact - z)) > 1e-4
-        ):
-            return None, False
-        if np.min(wt, initial=0.0) >= -1e-7:
-            self.regions.add(W, Xmap, Y, certified)
+        if result == _ILL_CONDITIONED:  # the LU's maps, checked by _region_of
+            exact, certified = self._region_of(act, side, th, None, 1e-9, 1e-10)
+        elif result == _ACCEPT_CACHE and slot >= 0:
+            regions.commit(slot, certified, th, act, side, const_min, total)
+        if exact is not None and not certified:
+            # As for the polish's result: certified when it is optimal for (11)'s alpha too.
+            g, b, l, u = self.vectors(th)
+            certified = self._feasible(exact, b, l, u, tol=1e-9) and self._stays_optimal_for_11(
+                exact, (act[1:] - 1).tolist(), (side[1:] > 0).tolist(), g, b, l, u)
         return exact, certified
 
     # ---------------------------------------------------------------- plan
@@ -779,9 +1129,11 @@ class WeightedMPC(ClosedLoopMPC):
 
     Attributes:
         stats: counts of plans by how they were obtained (``"region"``: a cached critical
-            region's exact solution, no solver call, ``"near"`` / ``"cold"``: proxsuite alone,
-            ``"polish"``: proxsuite then the active-set polish, ``"long"``, ``"fallback"``;
-            ``"inaccurate"``: not certified).
+            region's exact solution, no solver call, ``"walk"``: a miss settled by the region
+            walk, no solver call, ``"near"`` / ``"cold"``: proxsuite alone, ``"polish"``:
+            proxsuite then the active-set polish, ``"long"``, ``"fallback"``;
+            ``"inaccurate"``: not certified). The misses the walk left to proxsuite are
+            counted per grid in ``_WeightedQP.walk_failures``.
     """
 
     _env_hint = "WeightedMPC(env=env)"
@@ -803,8 +1155,8 @@ class WeightedMPC(ClosedLoopMPC):
         self.settings = settings or WeightedSettings()
         self._qps: dict[tuple, _WeightedQP] = {}
         self._fallback: LexMPC | None = None
-        self.stats = {"region": 0, "near": 0, "cold": 0, "long": 0, "polish": 0, "fallback": 0,
-                      "inaccurate": 0}
+        self.stats = {"region": 0, "walk": 0, "near": 0, "cold": 0, "long": 0, "polish": 0,
+                      "fallback": 0, "inaccurate": 0}
         self._init_closed_loop(env, lead_brake_decel, gap, stop_margin, replan_tolerance,
                                compensation)
 

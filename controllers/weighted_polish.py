@@ -1,4 +1,9 @@
-"""Exact polishing of an approximate solution of QP (11) by the primal active-set method.
+"""Exact finishing of QP (11) solves: the active-set polish and the region walk.
+
+Two exact active-set methods serve :class:`controllers.weighted.WeightedMPC`: the polish of an
+approximate proxsuite solution (:class:`ElasticPolish`, this docstring) and the *region walk*
+that settles a region miss from a cached critical region without any solver
+(:class:`RegionWalk`, :func:`walk_kernel`; see the last section).
 
 :class:`controllers.weighted.WeightedMPC` solves the rescaled QP (11) with proxsuite. On the
 states a closed loop visits most (at rest at a stop line, creeping to it, short first
@@ -27,11 +32,31 @@ make it feasible without changing the minimiser:
 
 The final working set (mapped back to the rows of (11)) is the active set whose KKT system
 the caller solves exactly and verifies (:meth:`controllers.weighted._WeightedQP._region`).
+
+The region walk
+---------------
+A parametric active-set method (qpOASES' online active-set strategy, Ferreau et al. 2008):
+the rescaled QP's data are affine in theta, so along the segment theta(t) = theta_0 + t
+(theta - theta_0) the minimiser and the multipliers are piecewise affine in t, with one active
+set per piece. Starting from the active set of a cached region, optimal at the theta_0 it was
+made at, :func:`walk_kernel` computes the derivatives of the multipliers and row values in t
+(the range-space form: H is positive definite, M = [A; C] H^-1 [A; C]^T is formed once per
+grid, the Cholesky factor of M[a, a] is updated per change), moves to the first t at which an
+inactive row's slack or an active row's multiplier reaches zero, and changes the active set
+there; a row that depends on the active ones (the speed and position rows of a bus at rest)
+replaces the one whose multiplier reaches zero first as its own grows. Ties (degenerate
+vertices) go to the least row index, against cycling. The result at t = 1 is a candidate
+only: the caller computes its region exactly and checks it at theta as any solver result
+(:func:`kkt_kernel`, :func:`controllers.weighted._region_kernel`). Each change costs O(k^2 +
+m k) (k active rows, m rows): ~4 us compiled, against ~1-4 ms for proxsuite (+ polish).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 from controllers.active_set import solve_active_set
 
@@ -203,3 +228,546 @@ class ElasticPolish:
                                max_iter=max_iter, tol=1e-10, cache=self.cache)
         return bool(res.converged and np.all(np.isfinite(res.x))
                     and float(np.max(np.abs(res.x - z))) <= tol)
+
+
+# ---------------------------------------------------------------------------------------------
+# The region walk: a parametric active-set step from a cached critical region (compiled).
+
+#: Walk results (:meth:`RegionWalk.walk`).
+WALK_OK, WALK_DEPENDENT, WALK_INFEASIBLE, WALK_STEPS = 0, 1, 2, 3
+
+
+@njit(cache=True, error_model="numpy")
+def _chol_rebuild(M: np.ndarray, act: np.ndarray, k: int, L: np.ndarray, first: int = 0
+                  ) -> float:
+    """Cholesky L L^T = M[act[:k], act[:k]] into L[:k, :k] (lower), rows first..k - 1 (the
+    rows above are kept: they depend on act[:first] only); the smallest of those rows'
+    pivots relative to their diagonal entry of M (<= 0: not positive definite, L invalid)."""
+    worst = np.inf
+    for i in range(first, k):
+        ai = act[i]
+        Li = L[i]
+        for j in range(i + 1):
+            Lj = L[j]
+            s = M[ai, act[j]]
+            for q in range(j):
+                s -= Li[q] * Lj[q]
+            if j < i:
+                Li[j] = s / Lj[j]
+            else:
+                rel = s / M[ai, ai]
+                worst = min(worst, rel)
+                if not rel > 0.0:
+                    return rel
+                Li[i] = math.sqrt(s)
+    return worst
+
+
+@njit(cache=True, error_model="numpy")
+def _chol_solve(L: np.ndarray, k: int, B: np.ndarray) -> None:
+    """B[:k] <- (L L^T)^-1 B[:k] in place (every column of B; row-oriented loops)."""
+    nc = B.shape[1]
+    for i in range(k):
+        Bi = B[i]
+        for q in range(i):
+            f = L[i, q]
+            Bq = B[q]
+            for c in range(nc):
+                Bi[c] -= f * Bq[c]
+        f = 1.0 / L[i, i]
+        for c in range(nc):
+            Bi[c] *= f
+    for i in range(k - 1, -1, -1):
+        Bi = B[i]
+        f = 1.0 / L[i, i]
+        for c in range(nc):
+            Bi[c] *= f
+        for q in range(i):
+            f = L[i, q]
+            Bq = B[q]
+            for c in range(nc):
+                Bq[c] -= f * Bi[c]
+
+
+@njit(cache=True, error_model="numpy")
+def _dot4(x: np.ndarray, y: np.ndarray, n: int) -> float:
+    """x[:n] . y[:n] with four partial sums (a dependency chain a quarter as long)."""
+    s0 = s1 = s2 = s3 = 0.0
+    m = n - n % 4
+    for q in range(0, m, 4):
+        s0 += x[q] * y[q]
+        s1 += x[q + 1] * y[q + 1]
+        s2 += x[q + 2] * y[q + 2]
+        s3 += x[q + 3] * y[q + 3]
+    for q in range(m, n):
+        s0 += x[q] * y[q]
+    return (s0 + s1) + (s2 + s3)
+
+
+@njit(cache=True, error_model="numpy")
+def _chol_solve_vec(L: np.ndarray, k: int, b: np.ndarray) -> None:
+    """b[:k] <- (L L^T)^-1 b[:k] in place (one vector; contiguous rows of L only)."""
+    for i in range(k):
+        Li = L[i]
+        s = b[i]
+        for q in range(i):
+            s -= Li[q] * b[q]
+        b[i] = s / Li[i]
+    for i in range(k - 1, -1, -1):
+        Li = L[i]
+        x = b[i] / Li[i]
+        b[i] = x
+        for q in range(i):
+            b[q] -= Li[q] * x
+
+
+@njit(cache=True, error_model="numpy")
+def _append_pivot(M: np.ndarray, act: np.ndarray, k: int, L: np.ndarray, j: int,
+                  coef: np.ndarray) -> float:
+    """Row j appended to the factor of M[act[:k], act[:k]]: L[k, :k + 1] is written and the
+    relative pivot returned; coef[:k] = M[act, act]^-1 M[act, j] (the coefficients of row j
+    in the active rows when it depends on them)."""
+    Lk = L[k]
+    Mj = M[j]
+    for i in range(k):
+        Li = L[i]
+        s = Mj[act[i]]
+        for q in range(i):
+            s -= Li[q] * Lk[q]
+        Lk[i] = s / Li[i]
+    d = Mj[j]
+    for i in range(k):
+        d -= Lk[i] * Lk[i]
+    for i in range(k):
+        coef[i] = Lk[i]
+    for i in range(k - 1, -1, -1):  # L^T coef = L[k, :k]
+        Li = L[i]
+        x = coef[i] / Li[i]
+        coef[i] = x
+        for q in range(i):
+            coef[q] -= Li[q] * x
+    rel = d / Mj[j]
+    if rel > 0.0:
+        Lk[k] = math.sqrt(d)
+    return rel
+
+
+@njit(cache=True, error_model="numpy")
+def _chol_delete(L: np.ndarray, k: int, pos: int, x: np.ndarray) -> None:
+    """The factor of M[act, act] with the row at position pos removed, from that of the k
+    rows, in place: the rows above stay, the trailing block gets the rank-one update
+    T' T'^T = T T^T + x x^T (x: the removed column below the diagonal; Givens-like
+    rotations, O((k - pos)^2)), then rows and columns shift by one."""
+    n = k - pos - 1
+    for i in range(n):
+        x[i] = L[pos + 1 + i, pos]
+    for i in range(n):
+        ii = pos + 1 + i
+        a, b = L[ii, ii], x[i]
+        r = math.sqrt(a * a + b * b)
+        c, s = r / a, b / a
+        L[ii, ii] = r
+        for j in range(i + 1, n):
+            jj = pos + 1 + j
+            v = (L[jj, ii] + s * x[j]) / c
+            L[jj, ii] = v
+            x[j] = c * x[j] - s * v
+    for ii in range(pos + 1, k):
+        for jj in range(pos):
+            L[ii - 1, jj] = L[ii, jj]
+        for jj in range(pos + 1, ii + 1):
+            L[ii - 1, jj - 1] = L[ii, jj]
+
+
+@njit(cache=True, error_model="numpy")
+def _remove(act: np.ndarray, side: np.ndarray, lam: np.ndarray, in_act: np.ndarray, k: int,
+            pos: int) -> int:
+    in_act[act[pos]] = False
+    for i in range(pos, k - 1):
+        act[i] = act[i + 1]
+        side[i] = side[i + 1]
+        lam[i] = lam[i + 1]
+    return k - 1
+
+
+@njit(cache=True, error_model="numpy")
+def walk_kernel(M: np.ndarray, Dt: np.ndarray, lfin: np.ndarray, ufin: np.ndarray,
+                mult_unit: float, nz: int, act0: np.ndarray, side0: np.ndarray,
+                th0: np.ndarray,
+                th: np.ndarray, max_steps: int, dep_tol: float,
+                ) -> tuple[int, np.ndarray, np.ndarray, int, np.ndarray]:
+    """:func:`_walk` from the active set (act0, side0), optimal at th0, to th.
+
+    Dt = [N_theta; lo; up]^T (:class:`RegionWalk`) gives the segment's data; the slopes count
+    as zero below 1e-11 (1 + max |th - th0|). Returns (status, act, side, steps, L), act and
+    side the final active set (nz: the most rows an independent set can have) and L the
+    Cholesky factor of its M[act, act] (for :func:`kkt_kernel`).
+    """
+    nrow = M.shape[0]
+    k0 = act0.shape[0]
+    act = np.zeros(nz, dtype=np.int64)
+    side = np.zeros(nz, dtype=np.int64)
+    L = np.zeros((nz + 1, nz + 1))
+    if k0 > nz:  # more rows than variables: not independent
+        return WALK_DEPENDENT, act[:0], side[:0], 0, L[:0, :0]
+    act[:k0] = act0
+    side[:k0] = side0
+    p = th.shape[0]
+    T = np.empty((2, p))
+    dmax = 0.0
+    for c in range(p):
+        T[0, c] = th0[c]
+        T[1, c] = th[c] - th0[c]
+        dmax = max(dmax, abs(T[1, c]))
+    V = T @ Dt  # (2, 3 nrow): [N theta; lo; up] at theta_0 and for d
+    status, k, steps = _walk(M, V[:, :nrow], V[:, nrow : 2 * nrow], V[:, 2 * nrow :], lfin, ufin,
+                             mult_unit, act, side, k0, max_steps, dep_tol,
+                             1e-11 * (1.0 + dmax), L)
+    return status, act[:k], side[:k], steps, np.ascontiguousarray(L[:k, :k])
+
+
+@njit(cache=True, error_model="numpy")
+def _walk(M: np.ndarray, n2: np.ndarray, lo2: np.ndarray, up2: np.ndarray,
+          lfin: np.ndarray, ufin: np.ndarray, mult_unit: float, act: np.ndarray,
+          side: np.ndarray, k0: int, max_steps: int, dep_tol: float, slope_tol: float,
+          L: np.ndarray) -> tuple[int, int, int]:
+    """Follow the segment theta(t) = theta_0 + t d, t in [0, 1], facet by facet.
+
+    Rows are those of [A; C] (row 0: the equality, always active). M = [A; C] H^-1 [A; C]^T
+    (symmetric); n2[0], lo2[0], up2[0] hold [A; C] H^-1 G theta_0 and the bounds' values at
+    theta_0, n2[1], lo2[1], up2[1] the same for d. For an active set a (sides in ``side``: +1
+    upper, -1 lower, 0 the equality) the multipliers solve M[a, a] lam = -(n + bound[a])
+    and the row values are [A; C] z = -n - M[:, a] lam, both affine in t. act[:k0],
+    side[:k0]: the start's active set, optimal at theta_0 (written over with the result;
+    act has room for nz rows, the most an independent set can have).
+
+    The multipliers and row values at t = 0 are solved for once; each step solves for their
+    derivatives in t only (one Cholesky solve with the factor of M[a, a], updated per change)
+    and moves the values to the first crossing of zero on (t, 1] (an inactive row's slack, an
+    active row's multiplier in units of mult_unit), where the active set changes: a multiplier
+    reaching zero: its row leaves; a slack reaching zero: its row joins, or, when it depends on
+    the active rows (relative Cholesky pivot <= dep_tol), it replaces the active row whose
+    multiplier reaches zero first as the new row's grows (qpOASES' rule); z and the
+    multipliers are continuous at every change. A row that has just left (joined) may not
+    rejoin (leave) at a zero-length step.
+
+    Returns (status, k, steps): ``WALK_OK`` with the active set at t = 1 in act[:k],
+    side[:k], or ``WALK_DEPENDENT`` (the start's rows not independent to dep_tol),
+    ``WALK_INFEASIBLE`` (a dependent row blocks and no multiplier can make room for it: the
+    hard set is infeasible beyond), ``WALK_STEPS`` (max_steps changes were not enough).
+    L ((nz + 1) x (nz + 1), work space) holds the Cholesky factor of M[act[:k], act[:k]].
+    """
+    nrow = M.shape[0]
+    nmax = act.shape[0]
+    k = k0
+    in_act = np.zeros(nrow, dtype=np.bool_)
+    for i in range(k):
+        in_act[act[i]] = True
+    if _chol_rebuild(M, act, k, L) <= dep_tol:
+        return WALK_DEPENDENT, k, 0
+    lam = np.empty(nmax + 1)  # multipliers at t
+    lamd = np.empty(nmax + 1)  # and their derivatives
+    coef = np.empty(nmax + 1)
+    cz = np.empty(nrow)  # row values at t
+    c_t = np.empty(2 * nrow + nmax)  # the ratio test's candidates
+    c_row = np.empty(2 * nrow + nmax, dtype=np.int64)
+    c_kind = np.empty(2 * nrow + nmax, dtype=np.int64)
+    c_idx = np.empty(2 * nrow + nmax, dtype=np.int64)
+    czd = np.empty(nrow)
+    n0, nd = n2[0], n2[1]
+    lo0, lod, up0, upd = lo2[0], lo2[1], up2[0], up2[1]
+    for i in range(k):
+        a = act[i]
+        lam[i] = -(n0[a] + (up0[a] if side[i] > 0 else lo0[a]))
+    _chol_solve_vec(L, k, lam)
+    for j in range(nrow):
+        cz[j] = -n0[j]
+    for i in range(k):
+        Ma = M[act[i]]
+        li = lam[i]
+        for j in range(nrow):
+            cz[j] -= Ma[j] * li
+    t = 0.0
+    last_in, last_out = -1, -1
+    zero, tie = 1e-12, 1e-10
+    have_lamd = False  # lamd already updated for the current set (after a join)
+    for step in range(max_steps + 1):
+        if not have_lamd:
+            for i in range(k):
+                a = act[i]
+                lamd[i] = -(nd[a] + (upd[a] if side[i] > 0 else lod[a]))
+            _chol_solve_vec(L, k, lamd)
+        have_lamd = False
+        for j in range(nrow):
+            czd[j] = -nd[j]
+        for i in range(k):
+            Ma = M[act[i]]
+            ld = lamd[i]
+            for j in range(nrow):
+                czd[j] -= Ma[j] * ld
+        # Ratio test: the first row value to cross zero on (t, 1]; among crossings within
+        # ``tie`` of the first one (degenerate vertices: at rest, many dependent speed and
+        # position rows are at their bounds at once), the row of least index (as in Bland's
+        # and Murty's least-index rules, against cycling).
+        nc = 0  # candidates: crossing t, row of [A; C], kind (-1/+1 join, 0 leave), index
+        best_t = 1.0
+        for j in range(1, nrow):
+            if in_act[j]:
+                continue
+            if lfin[j]:
+                vd = czd[j] - lod[j]
+                if vd < -slope_tol:
+                    tj = t + max(cz[j] - (lo0[j] + t * lod[j]), 0.0) / -vd
+                    if tj < best_t + tie and not (j == last_out and tj - t <= zero):
+                        c_t[nc], c_row[nc], c_kind[nc], c_idx[nc] = tj, j, -1, j
+                        nc += 1
+                        best_t = min(best_t, tj)
+            if ufin[j]:
+                vd = upd[j] - czd[j]
+                if vd < -slope_tol:
+                    tj = t + max(up0[j] + t * upd[j] - cz[j], 0.0) / -vd
+                    if tj < best_t + tie and not (j == last_out and tj - t <= zero):
+                        c_t[nc], c_row[nc], c_kind[nc], c_idx[nc] = tj, j, 1, j
+                        nc += 1
+                        best_t = min(best_t, tj)
+        for i in range(1, k):
+            vd = side[i] * lamd[i] / mult_unit
+            if vd < -slope_tol:
+                ti = t + max(side[i] * lam[i] / mult_unit, 0.0) / -vd
+                if ti < best_t + tie and not (act[i] == last_in and ti - t <= zero):
+                    c_t[nc], c_row[nc], c_kind[nc], c_idx[nc] = ti, act[i], 0, i
+                    nc += 1
+                    best_t = min(best_t, ti)
+        best, kind, best_row = -1, 0, nrow
+        if best_t < 1.0:
+            for c in range(nc):
+                if c_t[c] <= best_t + tie and c_row[c] < best_row:
+                    best, kind, best_row = c_idx[c], c_kind[c], c_row[c]
+        if best < 0:
+            return WALK_OK, k, step
+        if step == max_steps:
+            return WALK_STEPS, k, step
+        dt = best_t - t
+        t = best_t
+        for i in range(k):
+            lam[i] += dt * lamd[i]
+        for j in range(nrow):
+            cz[j] += dt * czd[j]
+        if kind == 0:  # a multiplier reaches zero: its row leaves
+            last_out, last_in = act[best], -1
+            _chol_delete(L, k, best, coef)
+            k = _remove(act, side, lam, in_act, k, best)
+            continue
+        j = best
+        rel = _append_pivot(M, act, k, L, j, coef)
+        if rel > dep_tol and k < nmax:  # independent: it joins, with multiplier 0
+            # The new direction by the bordered system (no new solve): with x the old lamd,
+            # m = M[a, j], c = coef = M[a, a]^-1 m and the pivot d, lamd_j = (rhs_j - m.x) / d
+            # and lamd_a = x - c lamd_j.
+            Mj = M[j]
+            lj = -(nd[j] + (upd[j] if kind > 0 else lod[j]))
+            for i in range(k):
+                lj -= Mj[act[i]] * lamd[i]
+            lj /= L[k, k] * L[k, k]
+            for i in range(k):
+                lamd[i] -= coef[i] * lj
+            lamd[k] = lj
+            have_lamd = True
+            act[k], side[k], lam[k] = j, kind, 0.0
+            in_act[j] = True
+            k += 1
+            last_in, last_out = j, -1
+            continue
+        # Row j depends on the active rows (j = sum coef_i a_i): it can join only in place of
+        # a row whose multiplier reaches zero when j's grows (with the right sign): the
+        # multipliers move by tau (-coef, kind), which keeps stationarity.
+        cmax = 0.0
+        for i in range(k):
+            cmax = max(cmax, abs(coef[i]))
+        tau = np.inf
+        for i in range(1, k):
+            r = kind * side[i] * coef[i]
+            if r > 1e-9 * cmax:
+                tau = min(tau, max(side[i] * lam[i], 0.0) / r)
+        out = -1
+        for i in range(1, k):  # least index among ties, as above
+            r = kind * side[i] * coef[i]
+            if r > 1e-9 * cmax and max(side[i] * lam[i], 0.0) / r <= tau + 1e-9 * mult_unit:
+                if out < 0 or act[i] < act[out]:
+                    out = i
+        if out < 0:
+            return WALK_INFEASIBLE, k, step
+        for i in range(k):
+            lam[i] -= tau * kind * coef[i]
+        last_out = act[out]
+        _chol_delete(L, k, out, lamd)
+        k = _remove(act, side, lam, in_act, k, out)
+        if not _append_pivot(M, act, k, L, j, coef) > dep_tol:
+            return WALK_DEPENDENT, k, step
+        act[k], side[k], lam[k] = j, kind, kind * tau
+        in_act[j] = True
+        k += 1
+        last_in = j
+    return WALK_STEPS, k, max_steps
+
+
+@njit(cache=True, error_model="numpy")
+def kkt_kernel(kkt: tuple, act: np.ndarray, side: np.ndarray, pivot_tol: float,
+               X: np.ndarray, Lam: np.ndarray, L0: np.ndarray) -> bool:
+    """The KKT solution of an active set as affine maps, by the range-space method.
+
+    kkt = (M, N, lo, up, HiC, Call, Z0, H, Hi, G, used): with rows [A; C] = Call (row 0 the
+    equality), HiC = Call H^-1, M = HiC Call^T, Z0 = -H^-1 G, N = HiC G (G: the objective's
+    gradient map, one column per parameter), the bounds' maps lo, up (zero columns where G
+    has extra ones) and used: the columns where Z0 is not zero. For the active rows a with
+    sides, Lam = -M[a, a]^-1 (N[a] + bound[a]) and X = Z0 - H^-1 C_a^T Lam solve
+    H X + G + C_a^T Lam = 0, C_a X = bound[a]; one step of iterative refinement on that KKT
+    system brings its residual to round-off. Columns whose right-hand side vanishes (the
+    positions of obstacles whose rows are inactive) are exactly zero in X and Lam and skipped
+    in the arithmetic. L0: the Cholesky factor of M[a, a] when known (the walk's), else
+    empty. Returns False (X, Lam undefined) when a pivot of M[a, a]'s Cholesky factor is
+    <= pivot_tol of its diagonal entry (ill-conditioned).
+    """
+    M, N, lo, up, HiC, Call, Z0, H, Hi, G, used0 = kkt
+    k = act.shape[0]
+    nz, q = Z0.shape
+    nb = lo.shape[1]
+    if L0.shape[0] == k:
+        L = L0
+        for i in range(k):
+            if not L[i, i] * L[i, i] > pivot_tol * M[act[i], act[i]]:
+                return False
+    else:
+        L = np.zeros((k, k))
+        if not _chol_rebuild(M, act, k, L) > pivot_tol:
+            return False
+    used = used0.copy()
+    for i in range(k):
+        a = act[i]
+        for c in range(nb):
+            if (up[a, c] if side[i] > 0 else lo[a, c]) != 0.0:
+                used[c] = True
+    cols = np.flatnonzero(used)
+    nc = cols.shape[0]
+    Ea = np.empty((k, nz))
+    HiEa = np.empty((k, nz))
+    R = np.zeros((k, nc))
+    lam = np.empty((k, nc))
+    for i in range(k):
+        a = act[i]
+        Ea[i] = Call[a]
+        HiEa[i] = HiC[a]
+        for cc in range(nc):
+            c = cols[cc]
+            b = 0.0
+            if c < nb:
+                b = up[a, c] if side[i] > 0 else lo[a, c]
+            R[i, cc] = b
+            lam[i, cc] = -(N[a, c] + b)
+    Z0c = np.empty((nz, nc))
+    Gc = np.empty((nz, nc))
+    for i in range(nz):
+        for cc in range(nc):
+            Z0c[i, cc] = Z0[i, cols[cc]]
+            Gc[i, cc] = G[i, cols[cc]]
+    _chol_solve(L, k, lam)
+    HiEat = np.ascontiguousarray(HiEa.T)
+    Eat = np.ascontiguousarray(Ea.T)
+    x = Z0c - HiEat @ lam
+    # Refinement: residuals r1 = H X + G + E^T Lam, r2 = E X - R; correction from the same
+    # factorisation: dl = S^-1 (r2 - E H^-1 r1), dx = -H^-1 (r1 + E^T dl).
+    r1 = H @ x + Gc + Eat @ lam
+    dl = Ea @ x - R - HiEa @ r1
+    _chol_solve(L, k, dl)
+    x -= Hi @ r1 + HiEat @ dl
+    lam += dl
+    X[:] = 0.0
+    Lam[:] = 0.0
+    for cc in range(nc):
+        c = cols[cc]
+        for i in range(nz):
+            X[i, c] = x[i, cc]
+        for i in range(k):
+            Lam[i, c] = lam[i, cc]
+    return True
+
+
+class RegionWalk:
+    """Range-space form of one QP (11) grid: critical regions' KKT maps and the region walk.
+
+    With H positive definite (it is: 2I on s, w and the speed terms' positive definite
+    curvature on u), the KKT system of an active set reduces to the Schur complement
+    M[a, a] = C_a H^-1 C_a^T: M over all rows [A; C] is formed once per grid, so an active set
+    costs the Cholesky factor of a k x k submatrix instead of an LU of the (nz + k)-square
+    KKT matrix. Ill-conditioned sets (a relative pivot below ``pivot_tol``) are left to the
+    caller's LU.
+
+    Args:
+        H: Hessian (nz x nz). A, B: the equality A z = B theta (1 x nz, 1 x p).
+        C, Lm, Um, lfin, ufin: the inequalities Lm theta <= C z <= Um theta where finite.
+        G, dg: the gradient g = G theta and its derivative with respect to the penalty scale.
+        zscale: the multipliers' scale (1 + 2 alpha').
+    """
+
+    #: Relative Cholesky pivot below which a set of rows counts as dependent (walk) or as too
+    #: ill-conditioned for the range-space KKT maps.
+    pivot_tol = 1e-10
+
+    def __init__(self, H: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray,
+                 Lm: np.ndarray, Um: np.ndarray, lfin: np.ndarray, ufin: np.ndarray,
+                 G: np.ndarray, dg: np.ndarray, zscale: float) -> None:
+        Lc = np.linalg.cholesky(H)
+        Li = np.linalg.inv(Lc)
+        Hi = Li.T @ Li
+        self.Hi = np.ascontiguousarray(0.5 * (Hi + Hi.T))
+        Call = np.vstack([A, C])
+        self.HiC = np.ascontiguousarray(Call @ self.Hi)
+        M = self.HiC @ Call.T
+        self.M = np.ascontiguousarray(0.5 * (M + M.T))
+        self.Call = np.ascontiguousarray(Call)
+        self.H = np.ascontiguousarray(H)
+        self.Gx = np.ascontiguousarray(np.column_stack([G, dg]))
+        self.Z0 = np.ascontiguousarray(-self.Hi @ self.Gx)
+        self.N = np.ascontiguousarray(self.HiC @ self.Gx)
+        self.lo = np.ascontiguousarray(np.vstack([B, Lm]))
+        self.up = np.ascontiguousarray(np.vstack([B, Um]))
+        # The range-space KKT maps' data (kkt_kernel).
+        self.kkt = (self.M, self.N, self.lo, self.up, self.HiC, self.Call, self.Z0, self.H,
+                    self.Hi, self.Gx, np.any(self.Z0 != 0.0, axis=0))
+        self.lfin = np.r_[False, lfin]
+        self.ufin = np.r_[False, ufin]
+        self.zscale = float(zscale)
+        # The walk's unit of multipliers: slopes below 1e-11 of it per unit of t (2e-9 for
+        # alpha' = 1e5, round-off for multipliers up to 2 alpha') count as zero. In units of
+        # zscale, as the regions' rows, multipliers of ~1e-6 (a bus at rest asked for
+        # v_des ~ 0) would be invisible and the walk could end at a wrong active set.
+        self.mult_unit = 1e-3 * self.zscale
+        p = G.shape[1]
+        # The walk's per-segment data, one product: [N_theta; lo; up] [theta_0, d].
+        self.Dt = np.ascontiguousarray(np.vstack([self.N[:, :p], self.lo, self.up]).T)
+        self.nrow = Call.shape[0]
+        self.nz = H.shape[0]
+
+    def maps(self, act: np.ndarray, side: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(X, Lam): the KKT solution of the active rows ``act`` of [A; C] (act[0] = 0, the
+        equality; side +1 upper, -1 lower) as maps of (theta, penalty scale): X is nz x (p + 1),
+        Lam k x (p + 1), the last columns the derivatives with respect to the penalty scale.
+        None when the set is too ill-conditioned for the range-space method."""
+        q = self.Gx.shape[1]
+        X = np.empty((self.nz, q))
+        Lam = np.empty((len(act), q))
+        ok = kkt_kernel(self.kkt, act, side, self.pivot_tol, X, Lam, np.zeros((0, 0)))
+        return (X, Lam) if ok else None
+
+    def walk(self, act: np.ndarray, side: np.ndarray, th0: np.ndarray, th: np.ndarray,
+             max_steps: int) -> tuple[int, np.ndarray, np.ndarray, int, np.ndarray]:
+        """The optimal active set at th, followed from the active set (act, side) optimal at
+        th0 (as :meth:`maps`) along the segment from th0 to th (:func:`walk_kernel`).
+
+        Returns (status, act, side, steps, L); act and side are the result when status is
+        ``WALK_OK``, L the Cholesky factor of their M[act, act] (:meth:`maps`' work).
+        """
+        status, a, s, steps, L = walk_kernel(self.M, self.Dt, self.lfin, self.ufin,
+                                             self.mult_unit, self.nz, act, side, th0, th,
+                                             max_steps, self.pivot_tol)
+        return int(status), a, s, int(steps), L

@@ -6,7 +6,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import bus_env  # noqa: F401  (registers BusDecel-v0)
@@ -103,6 +103,9 @@ def test_first_certified_is_the_first_column_meeting_every_row(seed: int, m: int
     rng = np.random.default_rng(seed)
     G, cands = rng.normal(size=(m, n)), rng.normal(size=(n, J))
     ub = np.quantile(G @ cands, 0.9, axis=1) + slack if J else rng.normal(size=m)
+    # a row exactly at its bound is decided by round-off (the loop and BLAS sum in different
+    # orders): the shield's bounds carry a tolerance; here such ties are left out
+    assume(not J or np.min(np.abs(G @ cands - ub[:, None])) > 1e-9)
     ok = np.flatnonzero(np.all(G @ cands <= ub[:, None], axis=0))
     assert first_certified(G, cands, ub) == (int(ok[0]) if ok.size else -1)
 
