@@ -305,6 +305,33 @@ def _dot4(x: np.ndarray, y: np.ndarray, n: int) -> float:
 
 
 @njit(cache=True, error_model="numpy")
+def _active_multipliers(L: np.ndarray, act: np.ndarray, side: np.ndarray, k: int,
+                        nv: np.ndarray, lov: np.ndarray, upv: np.ndarray,
+                        lam: np.ndarray) -> None:
+    """lam[:k] solving M[a, a] lam = -(nv[a] + bound[a]) (bound: upv or lov by side), with
+    L the Cholesky factor of M[a, a] (:func:`_walk`: the values at t = 0, or their
+    derivatives in t)."""
+    for i in range(k):
+        a = act[i]
+        lam[i] = -(nv[a] + (upv[a] if side[i] > 0 else lov[a]))
+    _chol_solve_vec(L, k, lam)
+
+
+@njit(cache=True, error_model="numpy")
+def _row_values(M: np.ndarray, act: np.ndarray, k: int, lam: np.ndarray, nv: np.ndarray,
+                out: np.ndarray) -> None:
+    """out = -nv - M[:, a] lam: the rows' values [A; C] z for the multipliers lam
+    (:func:`_walk`)."""
+    for j in range(out.shape[0]):
+        out[j] = -nv[j]
+    for i in range(k):
+        Ma = M[act[i]]
+        li = lam[i]
+        for j in range(out.shape[0]):
+            out[j] -= Ma[j] * li
+
+
+@njit(cache=True, error_model="numpy")
 def _chol_solve_vec(L: np.ndarray, k: int, b: np.ndarray) -> None:
     """b[:k] <- (L L^T)^-1 b[:k] in place (one vector; contiguous rows of L only)."""
     for i in range(k):
@@ -476,35 +503,17 @@ def _walk(M: np.ndarray, n2: np.ndarray, lo2: np.ndarray, up2: np.ndarray,
     czd = np.empty(nrow)
     n0, nd = n2[0], n2[1]
     lo0, lod, up0, upd = lo2[0], lo2[1], up2[0], up2[1]
-    for i in range(k):
-        a = act[i]
-        lam[i] = -(n0[a] + (up0[a] if side[i] > 0 else lo0[a]))
-    _chol_solve_vec(L, k, lam)
-    for j in range(nrow):
-        cz[j] = -n0[j]
-    for i in range(k):
-        Ma = M[act[i]]
-        li = lam[i]
-        for j in range(nrow):
-            cz[j] -= Ma[j] * li
+    _active_multipliers(L, act, side, k, n0, lo0, up0, lam)
+    _row_values(M, act, k, lam, n0, cz)
     t = 0.0
     last_in, last_out = -1, -1
     zero, tie = 1e-12, 1e-10
     have_lamd = False  # lamd already updated for the current set (after a join)
     for step in range(max_steps + 1):
         if not have_lamd:
-            for i in range(k):
-                a = act[i]
-                lamd[i] = -(nd[a] + (upd[a] if side[i] > 0 else lod[a]))
-            _chol_solve_vec(L, k, lamd)
+            _active_multipliers(L, act, side, k, nd, lod, upd, lamd)
         have_lamd = False
-        for j in range(nrow):
-            czd[j] = -nd[j]
-        for i in range(k):
-            Ma = M[act[i]]
-            ld = lamd[i]
-            for j in range(nrow):
-                czd[j] -= Ma[j] * ld
+        _row_values(M, act, k, lamd, nd, czd)
         # Ratio test: the first row value to cross zero on (t, 1]; among crossings within
         # ``tie`` of the first one (degenerate vertices: at rest, many dependent speed and
         # position rows are at their bounds at once), the row of least index (as in Bland's

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from weighted_cases import rescaled_clarabel
 
 from bus_env.params import BusParams
 from controllers import LexMPC, Plan, WeightedMPC
@@ -307,19 +308,6 @@ def _env_mpc() -> WeightedMPC:
     return mpc
 
 
-def _rescaled_clarabel(cp, q, th: np.ndarray):
-    """The rescaled QP that WeightedMPC solves, from its own matrices, solved by Clarabel."""
-    g, b, l, u = q.vectors(th)
-    z = cp.Variable(q.nz)
-    fl, fu = np.isfinite(l), np.isfinite(u)
-    cons = [q.A @ z == b, q.C[fl] @ z >= l[fl], q.C[fu] @ z <= u[fu]]
-    obj = 0.5 * cp.quad_form(z, cp.psd_wrap(0.5 * (q.H + q.H.T))) + g @ z
-    prob = cp.Problem(cp.Minimize(obj), cons)
-    prob.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12,
-               max_iter=500)
-    return prob.status, z.value
-
-
 def _objective(q, th: np.ndarray, z: np.ndarray) -> float:
     g = q.vectors(th)[0]
     return float(0.5 * z @ q.H @ z + g @ z)
@@ -347,7 +335,7 @@ def test_slow_closed_loop_states_are_exact_minimisers(state: tuple) -> None:
     assert np.max(plan.accel[1:-1]) <= ENV_BOUNDS[0][1] + TOL
     q = mpc._qp(first)
     th = q.theta(v0, a0, vdes, plan.obstacle)
-    status, zc = _rescaled_clarabel(cp, q, th)
+    status, zc = rescaled_clarabel(cp, q, th)
     assert status in ("optimal", "optimal_inaccurate")
     np.testing.assert_allclose(plan.accel[1:-1], zc[: q.n], atol=1e-6)
     # no feasible point does better (Clarabel's is feasible to ~1e-9)
@@ -420,7 +408,7 @@ def test_near_stop_states_match_clarabel(v0: float, a0: float, gap: float,
     plan = mpc.plan(v0, a0, 11.11, gap, first_interval=first)
     q = mpc._qp(first)
     th = q.theta(v0, a0, 11.11, plan.obstacle)
-    status, zc = _rescaled_clarabel(cp, q, th)
+    status, zc = rescaled_clarabel(cp, q, th)
     if status not in ("optimal", "optimal_inaccurate"):
         assert status == "infeasible" and plan.status == "infeasible"
         return

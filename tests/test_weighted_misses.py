@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from weighted_cases import kkt_at_theta, rescaled_clarabel, weighted_states
 
 from controllers import WeightedMPC
 from controllers.weighted import WeightedSettings
@@ -24,7 +25,6 @@ from controllers.weighted_polish import (
     _chol_delete,
     _chol_rebuild,
 )
-from evaluation.perf_mpc import random_states
 
 ENV_BOUNDS = ((-6.5, 1.5), 10.0)  # accel bounds (m/s^2) and jerk bound (m/s^3) of the env
 NO_WALK = WeightedSettings(walk_max_steps=0)  # every miss to proxsuite (+ polish), as before
@@ -39,46 +39,11 @@ def _mpcs(*settings_: WeightedSettings | None, env: bool = False) -> list[Weight
     return out
 
 
-def _states(n: int, seed: int) -> list[tuple[tuple, dict]]:
-    """The perf benchmark's states, then broader ones (no obstacle, short first intervals)."""
-    out: list[tuple[tuple, dict]] = [
-        ((s.speed, s.accel, s.desired_speed, s.obstacle), {}) for s in random_states(n, seed)
-    ]
-    rng = np.random.default_rng(seed)
-    for i in range(n // 2):
-        obstacle = None if i % 5 == 0 else float(rng.uniform(0.0, 100.0))
-        first = None if i % 3 else float(rng.choice([0.1, 0.5, 0.9]))
-        out.append(((float(rng.uniform(0.0, 11.11)), float(rng.uniform(-2.0, 0.8)),
-                     11.11 if i % 2 else float(rng.uniform(0.0, 11.11)), obstacle),
-                    {"first_interval": first}))
-    return out
-
-
-def _kkt_at_theta(q, z: np.ndarray, yz: np.ndarray, th: np.ndarray,
-                  mult_tol: float | None = None) -> None:
-    """Every KKT condition of the rescaled QP at theta, from the problem's own data
-    (multiplier signs to mult_tol, absolute; default: the region check's, 1e-9 of the
-    multipliers' unit (1 + 2 alpha') / 1000)."""
-    g, b, l, u = q.vectors(th)
-    cz = q.C @ z
-    assert abs(float(q.A[0] @ z - b[0])) <= 1e-9
-    assert np.all(cz >= l - 1e-9) and np.all(cz <= u + 1e-9)
-    scale = 1.0 + float(np.max(np.abs(g)))
-    stat = q.H @ z + g + q.A[0] * yz[0] + q.C.T @ yz[1:]
-    assert float(np.max(np.abs(stat))) <= 1e-7 * scale
-    ya = yz[1:]
-    tol_y = 1e-9 * q.walker.mult_unit if mult_tol is None else mult_tol
-    assert np.all(ya[np.isinf(u)] <= tol_y) and np.all(ya[np.isinf(l)] >= -tol_y)
-    up, lo = ya > tol_y, ya < -tol_y
-    assert np.all(np.abs(ya[up] * (u[up] - cz[up])) <= 1e-6 * scale)
-    assert np.all(np.abs(ya[lo] * (cz[lo] - l[lo])) <= 1e-6 * scale)
-
-
 @pytest.mark.parametrize("env", [False, True])
 def test_walk_misses_give_the_proxsuite_plans(env: bool) -> None:
     walk, no_walk, cold = _mpcs(None, NO_WALK, NO_CACHE, env=env)
     checked = 0
-    for args, kwargs in _states(160, seed=3 + env):
+    for args, kwargs in weighted_states(160, seed=3 + env):
         before = walk.stats["walk"]
         plan = walk.plan(*args, **kwargs)
         ref, ref_cold = no_walk.plan(*args, **kwargs), cold.plan(*args, **kwargs)
@@ -99,7 +64,7 @@ def test_walk_misses_give_the_proxsuite_plans(env: bool) -> None:
         assert inside
         z = q.regions.X[r] @ th
         np.testing.assert_array_equal(z[: q.n], plan.accel[1:-1])
-        _kkt_at_theta(q, z, q.regions.Y[r] @ th, th)
+        kkt_at_theta(q, z, q.regions.Y[r] @ th, th)
         hits = walk.stats["region"]
         again = walk.plan(*args, **kwargs)
         assert walk.stats["region"] == hits + 1
@@ -195,7 +160,7 @@ def test_random_states_match_the_proxsuite_path(
 def pair() -> tuple[WeightedMPC, WeightedMPC]:
     """A walk and a no-walk controller bound to env limits, warmed by the same 120 states."""
     walk, no_walk = _mpcs(None, NO_WALK, env=True)
-    for args, kwargs in _states(80, seed=9):
+    for args, kwargs in weighted_states(80, seed=9):
         walk.plan(*args, **kwargs)
         no_walk.plan(*args, **kwargs)
     return walk, no_walk
@@ -231,27 +196,14 @@ def test_near_rest_with_tiny_desired_speed_walk_is_exact(
     plan = walk.plan(v0, a0, vdes, obstacle, **kwargs)
     q = walk._qp(first)
     th = q.theta(v0, a0, vdes, plan.obstacle)
-    status, zc = _rescaled_clarabel(cp, q, th)
+    status, zc = rescaled_clarabel(cp, q, th)
     assert status in ("optimal", "optimal_inaccurate") and plan.status == "optimal"
     walked = walk.stats["walk"] > before
     np.testing.assert_allclose(plan.accel[1:-1], zc[: q.n], atol=1e-6 if walked else 5e-6)
     if walked:
         r, inside = q.regions.find(th, walk.settings.region_tol)
         assert inside
-        _kkt_at_theta(q, q.regions.X[r] @ th, q.regions.Y[r] @ th, th, mult_tol=1e-7)
-
-
-def _rescaled_clarabel(cp, q, th: np.ndarray):
-    """The rescaled QP that WeightedMPC solves, from its own matrices, solved by Clarabel."""
-    g, b, l, u = q.vectors(th)
-    z = cp.Variable(q.nz)
-    fl, fu = np.isfinite(l), np.isfinite(u)
-    cons = [q.A @ z == b, q.C[fl] @ z >= l[fl], q.C[fu] @ z <= u[fu]]
-    obj = 0.5 * cp.quad_form(z, cp.psd_wrap(0.5 * (q.H + q.H.T))) + g @ z
-    prob = cp.Problem(cp.Minimize(obj), cons)
-    prob.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12,
-               max_iter=500)
-    return prob.status, z.value
+        kkt_at_theta(q, q.regions.X[r] @ th, q.regions.Y[r] @ th, th, mult_tol=1e-7)
 
 
 def test_plans_are_deterministic() -> None:
@@ -259,7 +211,7 @@ def test_plans_are_deterministic() -> None:
     runs = []
     for _ in range(2):
         m, = _mpcs(None, env=True)
-        runs.append([m.plan(*a, **k) for a, k in _states(60, seed=17)])
+        runs.append([m.plan(*a, **k) for a, k in weighted_states(60, seed=17)])
         assert m.stats["walk"] > 0
     for p, r in zip(*runs, strict=True):
         np.testing.assert_array_equal(p.accel, r.accel)
@@ -271,7 +223,7 @@ def test_range_space_maps_match_the_kkt_lu() -> None:
     # LU of the full KKT matrix, on the active sets the regions hold and on random
     # independent subsets of them; the refined maps meet their own equations to round-off.
     m, = _mpcs(None)
-    for args, kwargs in _states(60, seed=23)[:60]:  # the perf states: the paper's grid
+    for args, kwargs in weighted_states(60, seed=23)[:60]:  # the perf states: the paper's grid
         m.plan(*args, **kwargs)
     q = m._qp(None)
     rng = np.random.default_rng(4)

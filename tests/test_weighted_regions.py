@@ -13,29 +13,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from proxsuite import proxqp
+from weighted_cases import kkt_at_theta, weighted_states
 
 from bus_env.params import BusParams
 from controllers import WeightedMPC
 from controllers.weighted import WeightedSettings, _Regions
-from evaluation.perf_mpc import random_states
 
 P = BusParams()
 ENV_BOUNDS = ((-6.5, 1.5), 10.0)  # accel bounds (m/s^2) and jerk bound (m/s^3) of the env
-
-
-def _states(n: int, seed: int) -> list[tuple[tuple, dict]]:
-    """The perf benchmark's states and broader ones (no obstacle, short first intervals)."""
-    out: list[tuple[tuple, dict]] = [
-        ((s.speed, s.accel, s.desired_speed, s.obstacle), {}) for s in random_states(n, seed)
-    ]
-    rng = np.random.default_rng(seed)
-    for i in range(n // 2):
-        obstacle = None if i % 5 == 0 else float(rng.uniform(0.0, 100.0))
-        first = None if i % 3 else float(rng.choice([0.1, 0.5, 0.9]))
-        out.append(((float(rng.uniform(0.0, 11.11)), float(rng.uniform(-2.0, 0.8)),
-                     11.11 if i % 2 else float(rng.uniform(0.0, 11.11)), obstacle),
-                    {"first_interval": first}))
-    return out
 
 
 @pytest.mark.parametrize("env_bounds", [None, ENV_BOUNDS])
@@ -46,7 +31,7 @@ def test_region_hits_are_the_minimisers(env_bounds: tuple | None) -> None:
         for m in (hot, cold):
             m._accel_bounds, m._max_jerk = env_bounds
     checked = 0
-    for args, kwargs in _states(240, seed=5):
+    for args, kwargs in weighted_states(240, seed=5):
         hits = hot.stats["region"]
         plan = hot.plan(*args, **kwargs)
         if hot.stats["region"] != hits + 1:
@@ -70,18 +55,7 @@ def test_region_hits_are_the_minimisers(env_bounds: tuple | None) -> None:
         # bound, stationarity with the region's multipliers, their signs, complementarity
         # (as proxsuite's results are checked in _kkt_ok; the active rows' slacks are ~1e-9
         # at bounds of ~50 m: the KKT map's accuracy with multipliers ~2e5).
-        cz = q.C @ z
-        assert abs(float(q.A[0] @ z - b[0])) <= 1e-9
-        assert np.all(cz >= l - 1e-9) and np.all(cz <= u + 1e-9)
-        scale = 1.0 + float(np.max(np.abs(g)))
-        stat = q.H @ z + g + q.A[0] * yz[0] + q.C.T @ yz[1:]
-        assert float(np.max(np.abs(stat))) <= 1e-7 * scale
-        ya = yz[1:]
-        tol_y = 1e-9 * q.zscale
-        assert np.all(ya[np.isinf(u)] <= tol_y) and np.all(ya[np.isinf(l)] >= -tol_y)
-        up, lo = ya > tol_y, ya < -tol_y
-        assert np.all(np.abs(ya[up] * (u[up] - cz[up])) <= 1e-6 * scale)
-        assert np.all(np.abs(ya[lo] * (cz[lo] - l[lo])) <= 1e-6 * scale)
+        kkt_at_theta(q, z, yz, th, mult_tol=1e-9 * q.zscale)
         # proxsuite, warm-started at the region's primal-dual point, accepts it.
         qp = q.qp
         qp.update(g=g, b=b, l=l, u=u, update_preconditioner=False)
