@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 from highway_env.road.road import LaneIndex
+from highway_env.utils import not_zero
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -36,16 +37,8 @@ def _clip(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else (hi if x > hi else x)
 
 
-def _not_zero(x: float, eps: float = 1e-2) -> float:
-    """highway_env.utils.not_zero in floats."""
-    if abs(x) > eps:
-        return x
-    return eps if x >= 0 else -eps
-
-
 _QUARTER_PI = 0.25 * math.pi
 _TWO_PI = 2.0 * math.pi
-
 
 BUS_COLOR = (50, 200, 0)
 CUT_IN_COLOR = (200, 0, 150)
@@ -68,7 +61,7 @@ class FloatSteering:
         lane = self.road.network.get_lane(target_lane_index)
         lon, lat = lane.local_coordinates(self.position)
         future_heading = lane.heading_at(lon + self.speed * self.TAU_PURSUIT)
-        speed = _not_zero(self.speed)
+        speed = not_zero(self.speed)
         heading_command = math.asin(_clip(-self.KP_LATERAL * lat / speed, -1.0, 1.0))
         heading_ref = future_heading + _clip(heading_command, -_QUARTER_PI, _QUARTER_PI)
         error = ((heading_ref - self.heading) + math.pi) % _TWO_PI - math.pi
@@ -336,8 +329,7 @@ class TrafficCar(FloatSteering, IDMVehicle):
         self.follow_road()
         if self.enable_lane_change:
             self.change_lane_policy()
-        steer_max = self.MAX_STEERING_ANGLE
-        steering = _clip(self.steering_control(self.target_lane_index), -steer_max, steer_max)
+        steering = self.steering_control(self.target_lane_index)  # within +-MAX_STEERING_ANGLE
         front, rear = self.road.neighbour_vehicles(self, self.lane_index)
         accel = self.acceleration(self, front, rear)
         if self.lane_index != self.target_lane_index:
@@ -384,11 +376,11 @@ class TrafficCar(FloatSteering, IDMVehicle):
         lane = ego_vehicle.lane
         if lane and lane.speed_limit is not None:
             target = _clip(target, 0, lane.speed_limit)
-        ratio = max(ego_vehicle.speed, 0) / abs(_not_zero(target))
+        ratio = max(ego_vehicle.speed, 0) / abs(not_zero(target))
         accel = self.COMFORT_ACC_MAX * (1 - ratio**self.DELTA)
         if front_vehicle:
             d = ego_vehicle.lane_distance_to(front_vehicle)
-            gap = self.desired_gap(ego_vehicle, front_vehicle) / _not_zero(d)
+            gap = self.desired_gap(ego_vehicle, front_vehicle) / not_zero(d)
             accel -= self.COMFORT_ACC_MAX * gap**2
         return accel
 
@@ -404,7 +396,6 @@ class TrafficCar(FloatSteering, IDMVehicle):
         else:
             dv = v - front_vehicle.speed
         return self.DISTANCE_WANTED + v * self.TIME_WANTED + v * dv / (2 * math.sqrt(ab))
-
 
 
 class RoadObstacle(Obstacle):

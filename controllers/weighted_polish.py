@@ -290,21 +290,6 @@ def _chol_solve(L: np.ndarray, k: int, B: np.ndarray) -> None:
 
 
 @njit(cache=True, error_model="numpy")
-def _dot4(x: np.ndarray, y: np.ndarray, n: int) -> float:
-    """x[:n] . y[:n] with four partial sums (a dependency chain a quarter as long)."""
-    s0 = s1 = s2 = s3 = 0.0
-    m = n - n % 4
-    for q in range(0, m, 4):
-        s0 += x[q] * y[q]
-        s1 += x[q + 1] * y[q + 1]
-        s2 += x[q + 2] * y[q + 2]
-        s3 += x[q + 3] * y[q + 3]
-    for q in range(m, n):
-        s0 += x[q] * y[q]
-    return (s0 + s1) + (s2 + s3)
-
-
-@njit(cache=True, error_model="numpy")
 def _active_multipliers(L: np.ndarray, act: np.ndarray, side: np.ndarray, k: int,
                         nv: np.ndarray, lov: np.ndarray, upv: np.ndarray,
                         lam: np.ndarray) -> None:

@@ -390,6 +390,8 @@ def test_traffic_car_float_laws_equal_highway_env(seed: int, dspeed: float, dhea
             if front is not None and front is not ego:
                 assert car.desired_gap(ego, front) == pytest.approx(
                     IDMVehicle.desired_gap(car, ego, front), rel=1e-12, abs=1e-12)
+            # (highway-env's acceleration calls self.desired_gap, i.e. the float one, which
+            # the lines above compare with highway-env's)
             assert car.acceleration(ego, front) == pytest.approx(
                 IDMVehicle.acceleration(car, ego, front), rel=1e-12, abs=1e-12)
 
