@@ -181,10 +181,14 @@ def _scan_insert(buf: np.ndarray, sizes: np.ndarray, starts: np.ndarray, count: 
     """Region r's scan rows (:class:`_Regions`) from its rows ``block`` (n_check x p).
 
     The theta-dependent rows (some |coefficient| of theta's first p - 1 entries above
-    const_tol) go, transposed, into columns [starts[r], starts[r] + sizes[r]) of buf, the
-    later regions' columns moved to make room; a region without any gets one row that never
-    binds (0, .., 0, inf). Updates sizes and starts (of regions 0..count - 1) and returns the
-    minimum of the constant rows' values (inf: none) and the number of columns in use.
+    const_tol) go, transposed, into columns [starts[r], starts[r] + sizes[r]) of buf; columns
+    it does not need are filled with a row that never binds (0, .., 0, inf), so a region that
+    replaces one with at least as many columns is written in place (the least recently used
+    region of a full cache: no other region's columns move), and only a region that needs
+    more moves the later regions' columns to make room. A region without any theta-dependent
+    row gets one row that never binds. Updates sizes and starts (of regions 0..count - 1) and
+    returns the minimum of the constant rows' values (inf: none) and the number of columns in
+    use.
     """
     n_check, p = block.shape
     varies = np.zeros(n_check, dtype=np.bool_)
@@ -206,7 +210,7 @@ def _scan_insert(buf: np.ndarray, sizes: np.ndarray, starts: np.ndarray, count: 
     for i in range(count):
         total += sizes[i]
     end = start + sizes[r]
-    new = max(nvar, 1)
+    new = max(nvar, 1, sizes[r])
     shift = new - sizes[r]
     for c in range(p):  # move the later regions' columns (rows of buf are contiguous)
         row = buf[c]
@@ -216,16 +220,14 @@ def _scan_insert(buf: np.ndarray, sizes: np.ndarray, starts: np.ndarray, count: 
         elif shift < 0:
             for col in range(end, total):
                 row[col + shift] = row[col]
-    if nvar == 0:
-        for c in range(p - 1):
-            buf[c, start] = 0.0
-        buf[p - 1, start] = np.inf
-    else:
-        rows = np.flatnonzero(varies)
-        for c in range(p):  # row by row of buf: contiguous writes
-            row = buf[c]
-            for n in range(nvar):
-                row[start + n] = block[rows[n], c]
+    rows = np.flatnonzero(varies)
+    for c in range(p):  # row by row of buf: contiguous writes
+        row = buf[c]
+        for n in range(nvar):
+            row[start + n] = block[rows[n], c]
+        pad = np.inf if c == p - 1 else 0.0
+        for n in range(nvar, new):
+            row[start + n] = pad
     sizes[r] = new
     acc = 0
     for i in range(count):
@@ -235,12 +237,12 @@ def _scan_insert(buf: np.ndarray, sizes: np.ndarray, starts: np.ndarray, count: 
 
 
 @njit(cache=True, error_model="numpy")
-def _region_kernel(kkt: tuple, pivot_tol: float, have_maps: bool, W_C: np.ndarray,
-                   W_B: np.ndarray, X: np.ndarray, Lam: np.ndarray, act: np.ndarray,
+def _region_kernel(kkt: tuple, pivot_tol: float, have_maps: bool, w_rows: np.ndarray,
+                   w_sign: np.ndarray, X: np.ndarray, Lam: np.ndarray, act: np.ndarray,
                    side: np.ndarray, th: np.ndarray, zscale: float, mult_unit: float,
                    z: np.ndarray, slack_tol: float, mult_tol: float, W: np.ndarray,
                    exact: np.ndarray, store: tuple, r: int, count: int, const_tol: float,
-                   L0: np.ndarray) -> tuple[int, bool, float, int]:
+                   L: np.ndarray, have_L: bool) -> tuple[int, bool, float, int]:
     """The region of an active set, its check at theta and its storage in the cache
     (:meth:`_WeightedQP._region_of`).
 
@@ -248,24 +250,29 @@ def _region_kernel(kkt: tuple, pivot_tol: float, have_maps: bool, W_C: np.ndarra
     upper, -1 lower). X (nz x (p + 1)), Lam (k x (p + 1)): the KKT maps of theta and, last
     column, their derivatives with respect to the penalty scale: given (have_maps) or
     computed here by :func:`controllers.weighted_polish.kkt_kernel` from kkt (with the
-    Cholesky factor L0 when it is known; result ``_ILL_CONDITIONED`` when it declines).
-    Writes the region's rows W (the primal rows W_C X - W_B, then sign * Lam[1:] /
-    mult_unit) and exact = X theta. Returns (result, certified, const_min, total):
+    Cholesky factor of M[act, act] in L when have_L, else computed into L, work space of at
+    least k x k; result ``_ILL_CONDITIONED`` when it declines).
+    Writes the region's rows W (the primal rows: for row j = w_rows[i] of [A; C] with sign
+    sigma = w_sign[i], sigma (row_j X - bound_j), the bound lo_j for sigma = +1 and up_j for
+    -1; then sign * Lam[1:] / mult_unit) and exact = X theta. Returns (result, certified,
+    const_min, total):
     ``_REJECT`` when a map is not finite, a primal row is below -slack_tol or a multiplier
     row below -mult_tol at theta, or exact is more than 1e-4 from z (z empty: not checked);
     else ``_ACCEPT_CACHE`` when every row holds to 1e-7 (then, when r >= 0, the region is
     written into slot r of the cache's arrays ``store`` = (W, X, Y, scan buffer, sizes,
-    starts; :class:`_Regions`, which holds ``count`` regions with it) and its scan rows
-    inserted), ``_ACCEPT`` otherwise. certified: dX = 0 and the multiplier derivatives of
-    the right signs (module docstring). const_min, total: :func:`_scan_insert`'s (inf and 0
-    when nothing was stored).
+    starts, theta_0, active sets, their sizes, certificates, constant minima, Cholesky
+    factors and their sizes; :class:`_Regions`, which holds ``count`` regions with it) and
+    its scan rows inserted), ``_ACCEPT`` otherwise. certified: dX = 0 and the multiplier
+    derivatives of the right signs (module docstring). const_min, total:
+    :func:`_scan_insert`'s (inf and 0 when nothing was stored).
     """
-    if not have_maps and not kkt_kernel(kkt, act, side, pivot_tol, X, Lam, L0):
+    if not have_maps and not kkt_kernel(kkt, act, side, pivot_tol, X, Lam, L, have_L):
         return _ILL_CONDITIONED, False, np.inf, 0
     nz, q = X.shape
     p = q - 1
     k = Lam.shape[0]
-    ns = W_C.shape[0]
+    ns = w_rows.shape[0]
+    lo, up, Call = kkt[2], kkt[3], kkt[5]
     used = np.zeros(p, dtype=np.bool_)
     for i in range(nz):
         for c in range(q):
@@ -286,12 +293,15 @@ def _region_kernel(kkt: tuple, pivot_tol: float, have_maps: bool, W_C: np.ndarra
     for i in range(nz):
         for cc in range(nc):
             Xc[i, cc] = X[i, cols[cc]]
-    WXc = W_C @ Xc
+    RXc = Call @ Xc  # the rows' values [A; C] X, once for both sides of a row
     for i in range(ns):
+        j = w_rows[i]
+        sg = w_sign[i]
+        bound = lo[j] if sg > 0.0 else up[j]
         for c in range(p):
-            W[i, c] = -W_B[i, c]
+            W[i, c] = -sg * bound[c]
         for cc in range(nc):
-            W[i, cols[cc]] += WXc[i, cc]
+            W[i, cols[cc]] += sg * RXc[j, cc]
     for i in range(1, k):
         f = side[i] / mult_unit
         for c in range(p):
@@ -321,7 +331,8 @@ def _region_kernel(kkt: tuple, pivot_tol: float, have_maps: bool, W_C: np.ndarra
         return _ACCEPT, certified, np.inf, 0
     if r < 0:
         return _ACCEPT_CACHE, certified, np.inf, 0
-    W_all, X_all, Y_all, buf, sizes, starts = store
+    W_all, X_all, Y_all, buf, sizes, starts, th0_all, act_all, side_all, nact, cert_all, \
+        cmin_all, L_all, nL = store
     block = W_all[r]
     nw = ns + k - 1
     block[:nw] = W[:nw]
@@ -336,6 +347,22 @@ def _region_kernel(kkt: tuple, pivot_tol: float, have_maps: bool, W_C: np.ndarra
         for c in range(p):
             Yr[act[i], c] = Lam[i, c]
     cmin, total = _scan_insert(buf, sizes, starts, count, r, block, const_tol)
+    # Where it was made, its active set and the factor of its M[act, act]: the region
+    # walk's start (none from the LU: have_maps).
+    th0_all[r] = th
+    for i in range(k):
+        act_all[r, i] = act[i]
+        side_all[r, i] = side[i]
+    nact[r] = k
+    cert_all[r] = certified
+    cmin_all[r] = cmin
+    nL[r] = 0
+    if not have_maps:
+        Lr = L_all[r]
+        for i in range(k):
+            for j in range(i + 1):
+                Lr[i, j] = L[i, j]
+        nL[r] = k
     return _ACCEPT_CACHE, certified, cmin, total
 
 
@@ -343,12 +370,13 @@ def _region_kernel(kkt: tuple, pivot_tol: float, have_maps: bool, W_C: np.ndarra
 def _walk_region_kernel(M: np.ndarray, Dt: np.ndarray, lfin: np.ndarray, ufin: np.ndarray,
                         mult_unit: float, act0: np.ndarray, side0: np.ndarray, th0: np.ndarray,
                         th: np.ndarray, max_steps: int, pivot_tol: float, kkt: tuple,
-                        W_C: np.ndarray, W_B: np.ndarray, zscale: float, slack_tol: float,
+                        w_rows: np.ndarray, w_sign: np.ndarray, zscale: float, slack_tol: float,
                         mult_tol: float, store: tuple, r: int, count: int, const_tol: float,
-                        ) -> tuple:
+                        L0: np.ndarray, nL0: int) -> tuple:
     """The region walk (:func:`controllers.weighted_polish.walk_kernel`) and, when it ends,
     its final active set's region and check at th (:func:`_region_kernel`, with the walk's
-    Cholesky factor), in one call (:meth:`_WeightedQP._walk`).
+    Cholesky factor), in one call (:meth:`_WeightedQP._walk`). L0: the start region's
+    Cholesky factor in L0[:nL0, :nL0] (nL0 = 0: none).
 
     Returns (walk status, steps, act, side, result, certified, const_min, total, exact); the
     last five are :func:`_region_kernel`'s (result ``_REJECT`` when the walk failed).
@@ -356,17 +384,17 @@ def _walk_region_kernel(M: np.ndarray, Dt: np.ndarray, lfin: np.ndarray, ufin: n
     nz, q = kkt[6].shape  # Z0: nz x (p + 1)
     p = q - 1
     status, act, side, steps, L = walk_kernel(M, Dt, lfin, ufin, mult_unit, nz, act0, side0,
-                                              th0, th, max_steps, pivot_tol)
+                                              th0, th, max_steps, pivot_tol, L0, nL0)
     k = act.shape[0]
     exact = np.empty(nz)
     if status != WALK_OK:
         return status, steps, act, side, _REJECT, False, np.inf, 0, exact
     X = np.empty((nz, q))
     Lam = np.empty((k, q))
-    W = np.empty((W_C.shape[0] + k - 1, p))
+    W = np.empty((w_rows.shape[0] + k - 1, p))
     result, certified, cmin, total = _region_kernel(
-        kkt, pivot_tol, False, W_C, W_B, X, Lam, act, side, th, zscale, mult_unit,
-        np.zeros(0), slack_tol, mult_tol, W, exact, store, r, count, const_tol, L)
+        kkt, pivot_tol, False, w_rows, w_sign, X, Lam, act, side, th, zscale, mult_unit,
+        np.zeros(0), slack_tol, mult_tol, W, exact, store, r, count, const_tol, L, True)
     return status, steps, act, side, result, certified, cmin, total, exact
 
 
@@ -395,6 +423,10 @@ class WeightedSettings:
         walk_max_steps: bound on the active-set changes of the region walk that settles a
             region miss from the least violated cached region (0: no walk, every miss goes
             to proxsuite).
+        seed_regions: when a grid's QP is built, cache the critical regions of the canonical
+            braking states (:meth:`_WeightedQP.seed_states`, 24 states, ~3-6 ms per grid), so
+            that the first misses walk from a nearby region instead of from the only one
+            there is (module docstring, "Seeded regions").
     """
 
     penalty: float = 1.0e5
@@ -410,6 +442,7 @@ class WeightedSettings:
     polish_max_iter: int = 200
     elastic: float = 1e5
     walk_max_steps: int = 40
+    seed_regions: bool = True
 
     def __post_init__(self) -> None:
         for name in ("penalty", "eps_abs", "region_tol", "feasibility_tol", "stall_residual",
@@ -427,6 +460,9 @@ class WeightedSettings:
         if min(self.max_iter, self.max_iter_in, self.long_max_iter, self.long_max_iter_in,
                self.polish_max_iter) < 1:
             raise ValueError("WeightedSettings iteration bounds must be >= 1")
+        if not isinstance(self.seed_regions, bool):
+            raise ValueError(
+                f"WeightedSettings.seed_regions must be a bool, got {self.seed_regions!r}")
 
 
 class _Regions:
@@ -464,6 +500,10 @@ class _Regions:
         self.act = np.zeros((capacity, nz), dtype=np.int64)
         self.side = np.zeros((capacity, nz), dtype=np.int64)
         self.nact = np.zeros(capacity, dtype=np.intp)
+        # The Cholesky factor of each region's M[act, act] (RegionWalk), where the walk from it
+        # starts; nL[r] = 0: none (the LU's regions).
+        self.L = np.full((capacity, nz, nz), 0.0)
+        self.nL = np.zeros(capacity, dtype=np.intp)
         self.clock = 0
         # The scan: theta-dependent rows of every region, transposed, regions in order, in a
         # buffer allocated once (columns [starts[r], starts[r] + sizes[r]) are region r's);
@@ -474,7 +514,10 @@ class _Regions:
         self._starts = self._starts_buf[:0]
         self._scan_t = self._buf[:, :0]
         self._const_min = np.zeros(capacity)
-        self.store = (self.W, self.X, self.Y, self._buf, self._sizes, self._starts_buf)
+        # What the compiled region check writes a new region into (_region_kernel).
+        self.store = (self.W, self.X, self.Y, self._buf, self._sizes, self._starts_buf,
+                      self.theta0, self.act, self.side, self.nact, self.certified,
+                      self._const_min, self.L, self.nL)
 
     def find(self, theta: np.ndarray, tol: float) -> tuple[int, bool]:
         """The region containing theta (or the least violated one) and whether it contains it.
@@ -507,8 +550,9 @@ class _Regions:
             theta: np.ndarray | None = None, act: np.ndarray | None = None,
             side: np.ndarray | None = None) -> None:
         """Cache a region (replacing the least recently used one when full); theta, act,
-        side: where it was made and its active set, the region walk's start.
-        (:meth:`_WeightedQP._region_of` writes its regions with its check, then commits.)"""
+        side: where it was made and its active set, the region walk's start (no Cholesky
+        factor: the walk computes it). (:meth:`_WeightedQP._region_of` has its regions
+        written by the compiled check, then commits.)"""
         r, count = self.slot()
         if r < 0:
             return
@@ -520,14 +564,9 @@ class _Regions:
         # Scan rows: the theta-dependent ones; the others (zero padding included) are constant.
         const_min, total = _scan_insert(self._buf, self._sizes, self._starts_buf, count, r,
                                         block, self._CONST)
-        self.commit(r, certified, theta, act, side, const_min, total)
-
-    def commit(self, r: int, certified: bool, theta: np.ndarray | None, act: np.ndarray | None,
-               side: np.ndarray | None, const_min: float, total: int) -> None:
-        """Region r (from :meth:`slot`) has been written (W, X, Y, its scan rows): record it."""
-        if r == self.count:
-            self.count += 1
         self.certified[r] = certified
+        self._const_min[r] = const_min
+        self.nL[r] = 0
         if theta is not None and act is not None and side is not None:
             self.theta0[r] = theta
             self.act[r, : len(act)] = act
@@ -535,9 +574,16 @@ class _Regions:
             self.nact[r] = len(act)
         else:
             self.nact[r] = 0
+        self.commit(r, total)
+
+    def commit(self, r: int, total: int) -> None:
+        """Region r (from :meth:`slot`) has been written (``store``: W, X, Y, its scan rows,
+        theta_0, active set, certificate, factor); total: the scan columns in use. Counts
+        it and marks it as the most recently used."""
+        if r == self.count:
+            self.count += 1
         self.clock += 1
         self.last_hit[r] = self.clock
-        self._const_min[r] = const_min
         self._starts = self._starts_buf[: self.count]
         self._scan_t = self._buf[:, :total]
 
@@ -722,27 +768,51 @@ class _WeightedQP:
         n_check = int(self.lfin.sum() + self.ufin.sum()) + 2 + nz + 1
         self.regions = _Regions(s.max_regions, n_check, nz, 1 + m_in, p)
         self.zscale = 1.0 + 2.0 * max(self.alpha_s, self.beta_s)
-        # A region's primal rows, one product: [sigma C_rows; A; -A] X - [sigma bounds; B; -B]
-        # (every finite lower bound, sigma = +1, then every finite upper bound, sigma = -1).
+        # A region's primal rows: sigma (row X - bound) for the rows of [A; C] (row 0 the
+        # equality) with a finite lower bound (sigma = +1), then those with a finite upper bound
+        # (sigma = -1), then the equality both ways.
         lfi, ufi = np.flatnonzero(self.lfin), np.flatnonzero(self.ufin)
-        self.W_C = np.vstack([self.C[lfi], -self.C[ufi], self.A, -self.A])
-        self.W_B = np.vstack([Lm[lfi], -Um[ufi], B, -B])
+        self.w_rows = np.r_[1 + lfi, 1 + ufi, 0, 0].astype(np.int64)
+        self.w_sign = np.r_[np.ones(lfi.size), -np.ones(ufi.size), 1.0, -1.0]
         self._no_z = np.zeros(0)
-        self._no_L = np.zeros((0, 0))
+        self._L_work = np.zeros((nz, nz))  # a region's Cholesky factor (_region_of)
         self.walker = RegionWalk(H, self.A, B, self.C, Lm, Um, self.lfin, self.ufin, G,
                                  self.dg, self.zscale)
         # Load the compiled walk now (once per process it costs ~10-50 ms), not at the first
         # miss: a walk of no step from the equality alone, nothing stored.
         w, one = self.walker, np.zeros(1, dtype=np.int64)
         _walk_region_kernel(w.M, w.Dt, w.lfin, w.ufin, w.mult_unit, one, one, np.zeros(p),
-                            np.zeros(p), 0, w.pivot_tol, w.kkt, self.W_C, self.W_B,
+                            np.zeros(p), 0, w.pivot_tol, w.kkt, self.w_rows, self.w_sign,
                             self.zscale, 1e-9, 1e-10, self.regions.store, -1, 0,
-                            self.regions._CONST)
+                            self.regions._CONST, self._L_work, 0)
         obstacle_rows = np.flatnonzero(self.kinds == "obstacle")
         self.polisher = ElasticPolish(
             H, self.A, self.C, np.isin(self.kinds, ("speed", "accel", "jerk")), self.lfin,
             self.ufin, n, params.comfort_accel, obstacle_rows, s.elastic * self.zscale,
         )
+
+    # ---------------------------------------------------------------- seeding
+    def seed_states(self) -> list[tuple[float, float, float, float | None]]:
+        """The canonical braking states (v_0, a_0, v_des, obstacle) whose regions seed the cache.
+
+        Derived from the bus constants, not from any benchmark: a quarter, half and full
+        v_max, cruising (a_0 = 0) or braking comfortably (a_0 = -a_c), asked for v_max, with no
+        obstacle or a static one at half, once and twice the comfortable stopping distance
+        from v_max, d = v_max^2 / (2 a_c).
+        """
+        p = self.params
+        vmax, a_c = p.max_speed, p.comfort_accel
+        d = vmax * vmax / (2.0 * a_c)
+        return [(f * vmax, a0, vmax, obs) for f in (0.25, 0.5, 1.0) for a0 in (-a_c, 0.0)
+                for obs in (None, 0.5 * d, d, 2.0 * d)]
+
+    def seed(self) -> int:
+        """Cache the regions of :meth:`seed_states` (solved as any plan); returns the number
+        of regions cached."""
+        for v0, a0, vdes, obs in self.seed_states():
+            x_obs = np.full(self.K, math.inf if obs is None else obs)
+            self.solve(self.theta(v0, a0, vdes, x_obs))
+        return self.regions.count
 
     # ---------------------------------------------------------------- data
     def theta(self, v0: float, a0: float, vdes: float, x_obs: np.ndarray) -> np.ndarray:
@@ -1009,12 +1079,11 @@ class _WeightedQP:
 
     def _region_of(self, act: np.ndarray, side: np.ndarray, th: np.ndarray,
                    z: np.ndarray | None, slack_tol: float, mult_tol: float = 1e-9,
-                   L: np.ndarray | None = None) -> tuple[np.ndarray | None, bool]:
+                   ) -> tuple[np.ndarray | None, bool]:
         """:meth:`_region` for an independent active set given as rows of [A; C] (act[0] = 0,
         the equality) with sides (+1 upper, -1 lower, 0 the equality). mult_tol: the wrong
         sign accepted on an active multiplier at theta, in the regions' unit of multipliers,
-        (1 + 2 alpha') / 1000 (1e-9: 2e-7 for alpha' = 1e5). L: the Cholesky factor of the
-        set's M[act, act] when known (the walk's).
+        (1 + 2 alpha') / 1000 (1e-9: 2e-7 for alpha' = 1e5).
 
         The KKT maps come from the range-space method (:meth:`RegionWalk.maps`: Cholesky of
         the k x k Schur complement, one refinement step), or from an LU of the full KKT
@@ -1031,14 +1100,14 @@ class _WeightedQP:
         # is the minimiser. Slacks within slack_tol are accepted (a degenerate stop, v = 0
         # at several half-points, may leave one dependent row at -1e-6 with the chosen
         # basis); only regions valid to 1e-7 at their own theta are cached.
-        W = np.empty((self.W_C.shape[0] + k, p))
+        W = np.empty((self.w_rows.shape[0] + k, p))
         exact = np.empty(self.nz)
         zz = self._no_z if z is None else z
         w, regions = self.walker, self.regions
         r, count = regions.slot()
-        args = (self.W_C, self.W_B, X, Lam, act, side, th, self.zscale, w.mult_unit, zz,
+        args = (self.w_rows, self.w_sign, X, Lam, act, side, th, self.zscale, w.mult_unit, zz,
                 slack_tol, mult_tol, W, exact, regions.store, r, count, regions._CONST,
-                self._no_L if L is None else L)
+                self._L_work, False)
         result, certified, const_min, total = _region_kernel(w.kkt, w.pivot_tol, False, *args)
         if result == _ILL_CONDITIONED:
             maps = self._kkt_lu(act[1:] - 1, side[1:] > 0)
@@ -1050,7 +1119,7 @@ class _WeightedQP:
         if result == _REJECT:
             return None, False
         if result == _ACCEPT_CACHE and r >= 0:
-            regions.commit(r, certified, th, act, side, const_min, total)
+            regions.commit(r, total)
         return exact, certified
 
     def _walk(self, r: int, th: np.ndarray) -> tuple[np.ndarray | None, bool]:
@@ -1069,15 +1138,16 @@ class _WeightedQP:
             _walk_region_kernel(
                 w.M, w.Dt, w.lfin, w.ufin, w.mult_unit, regions.act[r, :k],
                 regions.side[r, :k], regions.theta0[r], th, self.settings.walk_max_steps,
-                w.pivot_tol, w.kkt, self.W_C, self.W_B, self.zscale, 1e-9, 1e-10,
-                regions.store, slot, count, regions._CONST))
+                w.pivot_tol, w.kkt, self.w_rows, self.w_sign, self.zscale, 1e-9, 1e-10,
+                regions.store, slot, count, regions._CONST, regions.L[r],
+                int(regions.nL[r])))
         self.last_walk = (int(status), int(steps))
         if status != WALK_OK or result == _REJECT:
             return None, False
         if result == _ILL_CONDITIONED:  # the LU's maps, checked by _region_of
             exact, certified = self._region_of(act, side, th, None, 1e-9, 1e-10)
         elif result == _ACCEPT_CACHE and slot >= 0:
-            regions.commit(slot, certified, th, act, side, const_min, total)
+            regions.commit(slot, total)
         if exact is not None and not certified:
             # As for the polish's result: certified when it is optimal for (11)'s alpha too.
             g, b, l, u = self.vectors(th)
@@ -1174,6 +1244,8 @@ class WeightedMPC(ClosedLoopMPC):
             if q is None:
                 q = _WeightedQP(intervals, self.params, self._accel_bounds, self._max_jerk,
                                 self.settings)
+                if self.settings.seed_regions and self.settings.max_regions > 0:
+                    q.seed()
                 self._qps[key] = q
             if len(self._qps) < 4096:
                 self._qps[key0] = q

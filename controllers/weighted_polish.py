@@ -406,14 +406,16 @@ def _remove(act: np.ndarray, side: np.ndarray, lam: np.ndarray, in_act: np.ndarr
 def walk_kernel(M: np.ndarray, Dt: np.ndarray, lfin: np.ndarray, ufin: np.ndarray,
                 mult_unit: float, nz: int, act0: np.ndarray, side0: np.ndarray,
                 th0: np.ndarray,
-                th: np.ndarray, max_steps: int, dep_tol: float,
+                th: np.ndarray, max_steps: int, dep_tol: float, L0: np.ndarray, nL0: int,
                 ) -> tuple[int, np.ndarray, np.ndarray, int, np.ndarray]:
     """:func:`_walk` from the active set (act0, side0), optimal at th0, to th.
 
     Dt = [N_theta; lo; up]^T (:class:`RegionWalk`) gives the segment's data; the slopes count
-    as zero below 1e-11 (1 + max |th - th0|). Returns (status, act, side, steps, L), act and
-    side the final active set (nz: the most rows an independent set can have) and L the
-    Cholesky factor of its M[act, act] (for :func:`kkt_kernel`).
+    as zero below 1e-11 (1 + max |th - th0|). L0[:nL0, :nL0]: the Cholesky factor of the
+    start's M[act0, act0] when known (a cached region's; nL0 = len(act0)), else nL0 = 0 (it
+    is computed). Returns (status, act, side, steps, L), act and side the final active set (nz:
+    the most rows an independent set can have) and L the Cholesky factor of its M[act, act]
+    (for :func:`kkt_kernel`).
     """
     nrow = M.shape[0]
     k0 = act0.shape[0]
@@ -434,7 +436,7 @@ def walk_kernel(M: np.ndarray, Dt: np.ndarray, lfin: np.ndarray, ufin: np.ndarra
     V = T @ Dt  # (2, 3 nrow): [N theta; lo; up] at theta_0 and for d
     status, k, steps = _walk(M, V[:, :nrow], V[:, nrow : 2 * nrow], V[:, 2 * nrow :], lfin, ufin,
                              mult_unit, act, side, k0, max_steps, dep_tol,
-                             1e-11 * (1.0 + dmax), L)
+                             1e-11 * (1.0 + dmax), L, L0, nL0)
     return status, act[:k], side[:k], steps, np.ascontiguousarray(L[:k, :k])
 
 
@@ -442,7 +444,7 @@ def walk_kernel(M: np.ndarray, Dt: np.ndarray, lfin: np.ndarray, ufin: np.ndarra
 def _walk(M: np.ndarray, n2: np.ndarray, lo2: np.ndarray, up2: np.ndarray,
           lfin: np.ndarray, ufin: np.ndarray, mult_unit: float, act: np.ndarray,
           side: np.ndarray, k0: int, max_steps: int, dep_tol: float, slope_tol: float,
-          L: np.ndarray) -> tuple[int, int, int]:
+          L: np.ndarray, L0: np.ndarray, nL0: int) -> tuple[int, int, int]:
     """Follow the segment theta(t) = theta_0 + t d, t in [0, 1], facet by facet.
 
     Rows are those of [A; C] (row 0: the equality, always active). M = [A; C] H^-1 [A; C]^T
@@ -467,7 +469,8 @@ def _walk(M: np.ndarray, n2: np.ndarray, lo2: np.ndarray, up2: np.ndarray,
     side[:k], or ``WALK_DEPENDENT`` (the start's rows not independent to dep_tol),
     ``WALK_INFEASIBLE`` (a dependent row blocks and no multiplier can make room for it: the
     hard set is infeasible beyond), ``WALK_STEPS`` (max_steps changes were not enough).
-    L ((nz + 1) x (nz + 1), work space) holds the Cholesky factor of M[act[:k], act[:k]].
+    L ((nz + 1) x (nz + 1), work space) holds the Cholesky factor of M[act[:k], act[:k]];
+    L0[:nL0, :nL0]: the start's factor when known (nL0 = k0; copied, its pivots checked).
     """
     nrow = M.shape[0]
     nmax = act.shape[0]
@@ -475,7 +478,14 @@ def _walk(M: np.ndarray, n2: np.ndarray, lo2: np.ndarray, up2: np.ndarray,
     in_act = np.zeros(nrow, dtype=np.bool_)
     for i in range(k):
         in_act[act[i]] = True
-    if _chol_rebuild(M, act, k, L) <= dep_tol:
+    if nL0 == k and k > 0:
+        for i in range(k):
+            Li, L0i = L[i], L0[i]
+            for j in range(i + 1):
+                Li[j] = L0i[j]
+            if not Li[i] * Li[i] > dep_tol * M[act[i], act[i]]:
+                return WALK_DEPENDENT, k, 0
+    elif _chol_rebuild(M, act, k, L) <= dep_tol:
         return WALK_DEPENDENT, k, 0
     lam = np.empty(nmax + 1)  # multipliers at t
     lamd = np.empty(nmax + 1)  # and their derivatives
@@ -607,7 +617,7 @@ def _walk(M: np.ndarray, n2: np.ndarray, lo2: np.ndarray, up2: np.ndarray,
 
 @njit(cache=True, error_model="numpy")
 def kkt_kernel(kkt: tuple, act: np.ndarray, side: np.ndarray, pivot_tol: float,
-               X: np.ndarray, Lam: np.ndarray, L0: np.ndarray) -> bool:
+               X: np.ndarray, Lam: np.ndarray, L: np.ndarray, have_L: bool) -> bool:
     """The KKT solution of an active set as affine maps, by the range-space method.
 
     kkt = (M, N, lo, up, HiC, Call, Z0, H, Hi, G, used): with rows [A; C] = Call (row 0 the
@@ -618,23 +628,21 @@ def kkt_kernel(kkt: tuple, act: np.ndarray, side: np.ndarray, pivot_tol: float,
     H X + G + C_a^T Lam = 0, C_a X = bound[a]; one step of iterative refinement on that KKT
     system brings its residual to round-off. Columns whose right-hand side vanishes (the
     positions of obstacles whose rows are inactive) are exactly zero in X and Lam and skipped
-    in the arithmetic. L0: the Cholesky factor of M[a, a] when known (the walk's), else
-    empty. Returns False (X, Lam undefined) when a pivot of M[a, a]'s Cholesky factor is
-    <= pivot_tol of its diagonal entry (ill-conditioned).
+    in the arithmetic. L (at least k x k): the Cholesky factor of M[a, a] in L[:k, :k] when
+    have_L (the walk's), else work space where it is computed (either way it is there on
+    return True). Returns False (X, Lam undefined) when a pivot of M[a, a]'s Cholesky factor
+    is <= pivot_tol of its diagonal entry (ill-conditioned).
     """
     M, N, lo, up, HiC, Call, Z0, H, Hi, G, used0 = kkt
     k = act.shape[0]
     nz, q = Z0.shape
     nb = lo.shape[1]
-    if L0.shape[0] == k:
-        L = L0
+    if have_L:
         for i in range(k):
             if not L[i, i] * L[i, i] > pivot_tol * M[act[i], act[i]]:
                 return False
-    else:
-        L = np.zeros((k, k))
-        if not _chol_rebuild(M, act, k, L) > pivot_tol:
-            return False
+    elif not _chol_rebuild(M, act, k, L) > pivot_tol:
+        return False
     used = used0.copy()
     for i in range(k):
         a = act[i]
@@ -750,18 +758,23 @@ class RegionWalk:
         q = self.Gx.shape[1]
         X = np.empty((self.nz, q))
         Lam = np.empty((len(act), q))
-        ok = kkt_kernel(self.kkt, act, side, self.pivot_tol, X, Lam, np.zeros((0, 0)))
+        L = np.zeros((len(act), len(act)))
+        ok = kkt_kernel(self.kkt, act, side, self.pivot_tol, X, Lam, L, False)
         return (X, Lam) if ok else None
 
     def walk(self, act: np.ndarray, side: np.ndarray, th0: np.ndarray, th: np.ndarray,
-             max_steps: int) -> tuple[int, np.ndarray, np.ndarray, int, np.ndarray]:
+             max_steps: int, L0: np.ndarray | None = None,
+             ) -> tuple[int, np.ndarray, np.ndarray, int, np.ndarray]:
         """The optimal active set at th, followed from the active set (act, side) optimal at
-        th0 (as :meth:`maps`) along the segment from th0 to th (:func:`walk_kernel`).
+        th0 (as :meth:`maps`) along the segment from th0 to th (:func:`walk_kernel`; L0: the
+        Cholesky factor of M[act, act] when known).
 
         Returns (status, act, side, steps, L); act and side are the result when status is
         ``WALK_OK``, L the Cholesky factor of their M[act, act] (:meth:`maps`' work).
         """
         status, a, s, steps, L = walk_kernel(self.M, self.Dt, self.lfin, self.ufin,
                                              self.mult_unit, self.nz, act, side, th0, th,
-                                             max_steps, self.pivot_tol)
+                                             max_steps, self.pivot_tol,
+                                             np.zeros((0, 0)) if L0 is None else L0,
+                                             0 if L0 is None else len(act))
         return int(status), a, s, int(steps), L

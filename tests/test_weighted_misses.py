@@ -29,6 +29,7 @@ from controllers.weighted_polish import (
 ENV_BOUNDS = ((-6.5, 1.5), 10.0)  # accel bounds (m/s^2) and jerk bound (m/s^3) of the env
 NO_WALK = WeightedSettings(walk_max_steps=0)  # every miss to proxsuite (+ polish), as before
 NO_CACHE = WeightedSettings(max_regions=0)  # no regions at all: proxsuite from scratch
+UNSEEDED = WeightedSettings(seed_regions=False)  # only the regions of the states planned for
 
 
 def _mpcs(*settings_: WeightedSettings | None, env: bool = False) -> list[WeightedMPC]:
@@ -80,8 +81,8 @@ def test_walk_falls_back_to_proxsuite_when_it_must() -> None:
     # A state far from the only cached region (at 11.11 m/s, 30 m from an obstacle) needs
     # many active-set changes: with a budget of one change the walk gives up and proxsuite
     # solves it, with the plan of the unrestricted walk and of the proxsuite path.
-    short, = _mpcs(WeightedSettings(walk_max_steps=1))
-    walk, no_walk = _mpcs(None, NO_WALK)
+    short, = _mpcs(WeightedSettings(walk_max_steps=1, seed_regions=False))
+    walk, no_walk = _mpcs(UNSEEDED, NO_WALK)
     for m in (short, walk, no_walk):
         m.plan(11.11, 0.0, 11.11, 30.0)  # cold: proxsuite, one region cached
     state = (8.0, 0.0, 11.11, 60.0)
@@ -102,7 +103,7 @@ def test_walk_into_an_infeasible_hard_set_falls_back() -> None:
     # cached region finds a dependent hard row blocking with no multiplier to make room for
     # it (measured after 7-29 changes from various cached regions) and leaves it to
     # proxsuite; the plan is the strict LexMPC's, "infeasible", as without the walk.
-    walk, no_walk = _mpcs(None, NO_WALK)
+    walk, no_walk = _mpcs(UNSEEDED, NO_WALK)
     for m in (walk, no_walk):
         m.plan(2.0, -0.5, 11.11, 30.0)
     plan, ref = walk.plan(0.1, -3.0, 11.11, 30.0), no_walk.plan(0.1, -3.0, 11.11, 30.0)
@@ -250,6 +251,75 @@ def test_range_space_maps_match_the_kkt_lu() -> None:
         stat = np.abs(q.H @ X + Gx + E.T @ Lam)
         assert np.all(stat <= 1e-14 * (1.0 + np.abs(q.H) @ np.abs(X) + np.abs(Gx)
                                        + np.abs(E.T) @ np.abs(Lam)))
+
+
+def test_regions_keep_the_cholesky_factor_the_walk_starts_from() -> None:
+    # Every cached region made by the range-space maps keeps the Cholesky factor of its
+    # M[act, act] (a fresh factor to round-off, though it may come from the walk's updates),
+    # and a walk that starts from it ends where a walk that refactors ends.
+    m, = _mpcs(None)
+    states = weighted_states(80, seed=29)
+    for args, kwargs in states[:60]:
+        m.plan(*args, **kwargs)
+    q = m._qp(None)
+    R, w = q.regions, q.walker
+    with_factor = [r for r in range(R.count) if R.nL[r] > 0]
+    assert len(with_factor) >= 0.9 * R.count
+    for r in with_factor:
+        k = int(R.nact[r])
+        assert R.nL[r] == k
+        act = R.act[r, :k]
+        ref = np.linalg.cholesky(w.M[np.ix_(act, act)])
+        np.testing.assert_allclose(np.tril(R.L[r, :k, :k]), ref, atol=1e-9 * np.abs(ref).max())
+    walked = 0
+    for args, kwargs in states[60:]:
+        if kwargs.get("first_interval") is not None:
+            continue
+        th = q.theta(args[0], args[1], args[2], m.obstacle_bounds(q.motion.times, args[3]))
+        r, inside = R.find(th, m.settings.region_tol)
+        if inside or R.nL[r] == 0:
+            continue
+        k = int(R.nact[r])
+        act, side, th0 = R.act[r, :k], R.side[r, :k], R.theta0[r]
+        stored = w.walk(act, side, th0, th, 40, R.L[r])
+        fresh = w.walk(act, side, th0, th, 40)
+        assert stored[0] == fresh[0] == WALK_OK
+        plans = [w.maps(a, sd) for _, a, sd, _, _ in (stored, fresh)]
+        assert plans[0] is not None and plans[1] is not None
+        np.testing.assert_allclose(plans[0][0][:, :-1] @ th, plans[1][0][:, :-1] @ th,
+                                   atol=1e-9)
+        walked += 1
+    assert walked >= 3
+
+
+def test_seeded_regions_shorten_the_first_misses() -> None:
+    # A new grid caches the regions of the canonical braking states: they are region hits at
+    # once, and the perf benchmark's first states miss less and walk shorter than without
+    # them (measured over 6 x 1000 states: misses 63 -> 51, walks of > 10 changes 9 -> 5
+    # per 1000), with the same plans.
+    seeded, bare = _mpcs(None, UNSEEDED)
+    for m in (seeded, bare):
+        m.plan(11.11, 0.0, 11.11, 30.0)
+    q, qb = seeded._qp(None), bare._qp(None)
+    assert qb.regions.count == 1 and q.regions.count >= 12
+    hits = seeded.stats["region"]
+    for v0, a0, vdes, obs in q.seed_states():
+        seeded.plan(v0, a0, vdes, obs)
+    assert seeded.stats["region"] == hits + len(q.seed_states())
+    steps = {id(seeded): [], id(bare): []}
+    for args, kwargs in weighted_states(60, seed=31):
+        if kwargs.get("first_interval") is not None:
+            continue
+        plans = []
+        for m, qq in ((seeded, q), (bare, qb)):
+            qq.last_walk = None
+            hits = m.stats["region"]
+            plans.append(m.plan(*args, **kwargs))
+            if m.stats["region"] == hits:
+                steps[id(m)].append(qq.last_walk[1] if qq.last_walk else 99)
+        np.testing.assert_allclose(plans[0].accel, plans[1].accel, atol=1e-7)
+    assert len(steps[id(seeded)]) < len(steps[id(bare)])
+    assert sum(steps[id(seeded)]) < sum(steps[id(bare)])
 
 
 def test_cholesky_row_deletion_matches_a_new_factor() -> None:

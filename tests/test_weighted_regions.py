@@ -103,19 +103,28 @@ def test_region_scan_matches_brute_force(seed: int, capacity: int, adds: int) ->
         W[kind == 1, :-1] = 0.0  # constant
         W[kind == 2] = 0.0  # vanishing
         before = regions.last_hit[: regions.count].copy()
+        starts_before = regions._starts.copy()
+        sizes_before = regions._sizes[: regions.count].copy()
         full = regions.count == capacity
         X = rng.normal(size=(nz, p))
         regions.add(W, X, rng.normal(size=(2, p)), bool(rng.integers(2)))
+        n_dep = int(np.sum(np.abs(W[:, :-1]).max(axis=1) > 0.0))
         if full:  # the least recently used region was replaced
             r = int(np.argmin(before))
             np.testing.assert_array_equal(regions.X[r], X)
-        # The scan holds exactly every region's theta-dependent rows, in region order.
-        cols = np.concatenate([
-            regions.W[r][np.abs(regions.W[r][:, :-1]).max(axis=1) > 0.0]
-            if np.any(np.abs(regions.W[r][:, :-1]) > 0.0) else np.r_[np.zeros(p - 1), np.inf][None]
-            for r in range(regions.count)
-        ])
-        np.testing.assert_array_equal(regions._scan_t, cols.T)
+            if n_dep <= sizes_before[r]:  # it fits: written in place, nothing else moves
+                np.testing.assert_array_equal(regions._starts, starts_before)
+        # The scan holds every region's theta-dependent rows, in region order, each followed
+        # by rows that never bind (0, .., 0, inf) up to its size (what a replaced region with
+        # more rows left; one such row for a region with none), and nothing else.
+        never = np.r_[np.zeros(p - 1), np.inf]
+        cols = []
+        for r in range(regions.count):
+            dep = regions.W[r][np.abs(regions.W[r][:, :-1]).max(axis=1) > 0.0]
+            size = int(regions._sizes[r])
+            assert size >= max(len(dep), 1)
+            cols.append(np.vstack([dep, np.tile(never, (size - len(dep), 1))]))
+        np.testing.assert_array_equal(regions._scan_t, np.concatenate(cols).T)
         for _ in range(5):
             theta = np.r_[rng.normal(size=p - 1), 1.0]
             mins = _brute_force(regions, theta)
