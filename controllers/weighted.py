@@ -367,7 +367,7 @@ def _region_kernel(kkt: tuple, pivot_tol: float, have_maps: bool, w_rows: np.nda
 
 
 @njit(cache=True, error_model="numpy")
-def _walk_region_kernel(M: np.ndarray, Dt: np.ndarray, lfin: np.ndarray, ufin: np.ndarray,
+def _walk_region_kernel(M: np.ndarray, Dt: tuple, lfin: np.ndarray, ufin: np.ndarray,
                         mult_unit: float, act0: np.ndarray, side0: np.ndarray, th0: np.ndarray,
                         th: np.ndarray, max_steps: int, pivot_tol: float, kkt: tuple,
                         w_rows: np.ndarray, w_sign: np.ndarray, zscale: float, slack_tol: float,
@@ -424,7 +424,7 @@ class WeightedSettings:
             region miss from the least violated cached region (0: no walk, every miss goes
             to proxsuite).
         seed_regions: when a grid's QP is built, cache the critical regions of the canonical
-            braking states (:meth:`_WeightedQP.seed_states`, 24 states, ~3-6 ms per grid), so
+            braking states (:meth:`_WeightedQP.seed_states`, 60 states, ~10 ms per grid), so
             that the first misses walk from a nearby region instead of from the only one
             there is (module docstring, "Seeded regions").
     """
@@ -795,16 +795,18 @@ class _WeightedQP:
     def seed_states(self) -> list[tuple[float, float, float, float | None]]:
         """The canonical braking states (v_0, a_0, v_des, obstacle) whose regions seed the cache.
 
-        Derived from the bus constants, not from any benchmark: a quarter, half and full
-        v_max, cruising (a_0 = 0) or braking comfortably (a_0 = -a_c), asked for v_max, with no
-        obstacle or a static one at half, once and twice the comfortable stopping distance
-        from v_max, d = v_max^2 / (2 a_c).
+        A grid over the bus's envelope, derived from its constants, not from any benchmark:
+        speeds 0.2, 0.4, .., 1.0 v_max, cruising (a_0 = 0) or braking comfortably (a_0 = -a_c),
+        asked for v_max, with no obstacle or a static one at 0.25, 0.5, 0.75, 1 and 2 times
+        the comfortable stopping distance from v_max, d = v_max^2 / (2 a_c): 60 states (~34
+        distinct regions on the paper's grid).
         """
         p = self.params
         vmax, a_c = p.max_speed, p.comfort_accel
         d = vmax * vmax / (2.0 * a_c)
-        return [(f * vmax, a0, vmax, obs) for f in (0.25, 0.5, 1.0) for a0 in (-a_c, 0.0)
-                for obs in (None, 0.5 * d, d, 2.0 * d)]
+        return [(f * vmax, a0, vmax, None if o is None else o * d)
+                for f in (0.2, 0.4, 0.6, 0.8, 1.0) for a0 in (-a_c, 0.0)
+                for o in (None, 0.25, 0.5, 0.75, 1.0, 2.0)]
 
     def seed(self) -> int:
         """Cache the regions of :meth:`seed_states` (solved as any plan); returns the number

@@ -403,27 +403,29 @@ def _remove(act: np.ndarray, side: np.ndarray, lam: np.ndarray, in_act: np.ndarr
 
 
 @njit(cache=True, error_model="numpy")
-def walk_kernel(M: np.ndarray, Dt: np.ndarray, lfin: np.ndarray, ufin: np.ndarray,
+def walk_kernel(M: np.ndarray, Dt: tuple, lfin: np.ndarray, ufin: np.ndarray,
                 mult_unit: float, nz: int, act0: np.ndarray, side0: np.ndarray,
                 th0: np.ndarray,
                 th: np.ndarray, max_steps: int, dep_tol: float, L0: np.ndarray, nL0: int,
                 ) -> tuple[int, np.ndarray, np.ndarray, int, np.ndarray]:
     """:func:`_walk` from the active set (act0, side0), optimal at th0, to th.
 
-    Dt = [N_theta; lo; up]^T (:class:`RegionWalk`) gives the segment's data; the slopes count
-    as zero below 1e-11 (1 + max |th - th0|). L0[:nL0, :nL0]: the Cholesky factor of the
+    Dt = (ptr, col, val): the nonzeros of [N_theta; lo; up]^T by rows (one row per entry of
+    theta, :class:`RegionWalk`; ~10 % of its entries) give the segment's data; the slopes
+    count as zero below 1e-11 (1 + max |th - th0|). L0[:nL0, :nL0]: the Cholesky factor of the
     start's M[act0, act0] when known (a cached region's; nL0 = len(act0)), else nL0 = 0 (it
     is computed). Returns (status, act, side, steps, L), act and side the final active set (nz:
-    the most rows an independent set can have) and L the Cholesky factor of its M[act, act]
-    (for :func:`kkt_kernel`).
+    the most rows an independent set can have) and L[:k, :k] (lower triangle; L is
+    (nz + 1) x (nz + 1) work space) the Cholesky factor of its M[act, act] (for
+    :func:`kkt_kernel`).
     """
     nrow = M.shape[0]
     k0 = act0.shape[0]
     act = np.zeros(nz, dtype=np.int64)
     side = np.zeros(nz, dtype=np.int64)
-    L = np.zeros((nz + 1, nz + 1))
+    L = np.empty((nz + 1, nz + 1))  # only lower triangles are ever read
     if k0 > nz:  # more rows than variables: not independent
-        return WALK_DEPENDENT, act[:0], side[:0], 0, L[:0, :0]
+        return WALK_DEPENDENT, act[:0], side[:0], 0, L
     act[:k0] = act0
     side[:k0] = side0
     p = th.shape[0]
@@ -433,11 +435,20 @@ def walk_kernel(M: np.ndarray, Dt: np.ndarray, lfin: np.ndarray, ufin: np.ndarra
         T[0, c] = th0[c]
         T[1, c] = th[c] - th0[c]
         dmax = max(dmax, abs(T[1, c]))
-    V = T @ Dt  # (2, 3 nrow): [N theta; lo; up] at theta_0 and for d
+    # V (2 x 3 nrow) = T Dt: [N theta; lo; up] at theta_0 and for d, from Dt's nonzeros.
+    ptr, col, val = Dt
+    V = np.zeros((2, 3 * nrow))
+    V0, V1 = V[0], V[1]
+    for c in range(p):
+        t0, t1 = T[0, c], T[1, c]
+        for i in range(ptr[c], ptr[c + 1]):
+            j = col[i]
+            V0[j] += t0 * val[i]
+            V1[j] += t1 * val[i]
     status, k, steps = _walk(M, V[:, :nrow], V[:, nrow : 2 * nrow], V[:, 2 * nrow :], lfin, ufin,
                              mult_unit, act, side, k0, max_steps, dep_tol,
                              1e-11 * (1.0 + dmax), L, L0, nL0)
-    return status, act[:k], side[:k], steps, np.ascontiguousarray(L[:k, :k])
+    return status, act[:k], side[:k], steps, L
 
 
 @njit(cache=True, error_model="numpy")
@@ -745,8 +756,13 @@ class RegionWalk:
         # v_des ~ 0) would be invisible and the walk could end at a wrong active set.
         self.mult_unit = 1e-3 * self.zscale
         p = G.shape[1]
-        # The walk's per-segment data, one product: [N_theta; lo; up] [theta_0, d].
-        self.Dt = np.ascontiguousarray(np.vstack([self.N[:, :p], self.lo, self.up]).T)
+        # The walk's per-segment data [N_theta; lo; up] [theta_0, d], from the nonzeros of
+        # Dt = [N_theta; lo; up]^T by rows (walk_kernel): ~10 % of its entries (the speed
+        # terms, v_0, a_0, v_des and the constant; one entry per obstacle position).
+        Dt = np.vstack([self.N[:, :p], self.lo, self.up]).T
+        nnz = Dt != 0.0
+        self.Dt = (np.r_[0, np.cumsum(nnz.sum(axis=1))].astype(np.int64),
+                   np.nonzero(nnz)[1].astype(np.int64), np.ascontiguousarray(Dt[nnz]))
         self.nrow = Call.shape[0]
         self.nz = H.shape[0]
 
@@ -770,7 +786,8 @@ class RegionWalk:
         Cholesky factor of M[act, act] when known).
 
         Returns (status, act, side, steps, L); act and side are the result when status is
-        ``WALK_OK``, L the Cholesky factor of their M[act, act] (:meth:`maps`' work).
+        ``WALK_OK``, L[:k, :k] the Cholesky factor of their M[act, act] (lower triangle; k =
+        len(act)).
         """
         status, a, s, steps, L = walk_kernel(self.M, self.Dt, self.lfin, self.ufin,
                                              self.mult_unit, self.nz, act, side, th0, th,

@@ -27,7 +27,9 @@ from controllers.weighted_polish import (
 )
 
 ENV_BOUNDS = ((-6.5, 1.5), 10.0)  # accel bounds (m/s^2) and jerk bound (m/s^3) of the env
-NO_WALK = WeightedSettings(walk_max_steps=0)  # every miss to proxsuite (+ polish), as before
+# Every miss to proxsuite (+ polish), as before the walk (no seeded regions: 60 proxsuite solves
+# per grid otherwise).
+NO_WALK = WeightedSettings(walk_max_steps=0, seed_regions=False)
 NO_CACHE = WeightedSettings(max_regions=0)  # no regions at all: proxsuite from scratch
 UNSEEDED = WeightedSettings(seed_regions=False)  # only the regions of the states planned for
 
@@ -42,7 +44,9 @@ def _mpcs(*settings_: WeightedSettings | None, env: bool = False) -> list[Weight
 
 @pytest.mark.parametrize("env", [False, True])
 def test_walk_misses_give_the_proxsuite_plans(env: bool) -> None:
-    walk, no_walk, cold = _mpcs(None, NO_WALK, NO_CACHE, env=env)
+    # Unseeded, so that most first visits are walks (the seeded regions' plans are compared
+    # with these in test_seeded_regions_shorten_the_first_misses).
+    walk, no_walk, cold = _mpcs(UNSEEDED, NO_WALK, NO_CACHE, env=env)
     checked = 0
     for args, kwargs in weighted_states(160, seed=3 + env):
         before = walk.stats["walk"]
