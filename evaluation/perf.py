@@ -6,8 +6,8 @@ Subcommands (others add theirs with :func:`build_parser`'s ``subparsers``):
   gymnasium's ``MountainCarContinuous-v0``, both through ``gym.make`` in the same process with
   actions drawn beforehand (so the action sampler is not what is timed), and their ratio.
 * ``mpc``: time per ``plan()`` of LexMPC strict (10), at_all_cost (8) and WeightedMPC (11)
-  over random states with obstacles, against the same problems in cvxpy with parameters
-  (:mod:`evaluation.perf_mpc`).
+  over random states with obstacles (three runs of fresh controllers on 1000 states each),
+  against the same problems in cvxpy with parameters (:mod:`evaluation.perf_mpc`).
 * ``shield``: steps per second of ``BusDecel-v0`` wrapped in ``controllers.shield.MPCShield``
   (mode "project", a_max hard) driven by a uniformly random policy, for the default config
   (passengers on) and for the random-obstacle benchmark config; also the intervention rate and
@@ -131,7 +131,8 @@ def run_mpc(args: argparse.Namespace) -> list[dict[str, Any]]:
     """Median and p99 time per plan() over random states with obstacles, against cvxpy."""
     from evaluation.perf_mpc import run_mpc_benchmark
 
-    rows = run_mpc_benchmark(args.states, args.cvxpy_states, args.seed, progress=not args.json)
+    rows = run_mpc_benchmark(args.states, args.cvxpy_states, args.seed, progress=not args.json,
+                             repeats=args.repeats)
     if args.json:
         print(json.dumps(rows))
     return rows
@@ -175,7 +176,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
     q.set_defaults(func=run_shield)
     r = sub.add_parser("mpc", help="time per plan() of LexMPC (10), (8) and QP (11) vs cvxpy",
                        description=run_mpc.__doc__)
-    r.add_argument("--states", type=int, default=1000, help="random states (default 1000)")
+    r.add_argument("--states", type=int, default=1000,
+                   help="random states per run (default 1000)")
+    r.add_argument("--repeats", type=int, default=3,
+                   help="runs, each a fresh controller on its own states; median and p99 of "
+                        "all their calls (default 3)")
     r.add_argument("--cvxpy-states", type=int, default=100,
                    help="of which solved by the cvxpy baseline too (default 100; 0: none)")
     r.add_argument("--seed", type=int, default=0)

@@ -143,29 +143,50 @@ def _time_calls(fn: Any, states: list[RandomState]) -> tuple[np.ndarray, list[np
 
 
 def run_mpc_benchmark(n_states: int = 1000, n_cvxpy: int = 100, seed: int = 0,
-                      progress: bool = True) -> list[dict[str, Any]]:
-    """Time LexMPC strict/at_all_cost, WeightedMPC and their cvxpy versions; one row each."""
+                      progress: bool = True, repeats: int = 3) -> list[dict[str, Any]]:
+    """Time LexMPC strict/at_all_cost, WeightedMPC and their cvxpy versions; one row each.
+
+    Each of ``repeats`` runs times a fresh controller (built by one plan outside the timing)
+    on ``n_states`` states of its own (seeds seed, seed + 1, ..); the median and p99 are of
+    all the runs' calls together, and each run's own p99 / median is reported too (one run's
+    p99 rests on its 10 slowest calls, which a short slowdown of a shared machine moves).
+    The cvxpy baseline solves the first run's first ``n_cvxpy`` states.
+    """
     from controllers.mpc import LexMPC
     from controllers.weighted import WeightedMPC
 
-    states = random_states(n_states, seed)
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats!r}")
+    runs = [random_states(n_states, seed + r) for r in range(repeats)]
+    states = runs[0]
     rows: list[dict[str, Any]] = []
     ours: dict[str, tuple[np.ndarray, list[np.ndarray]]] = {}
-    candidates: list[tuple[str, Any]] = [("strict", LexMPC("strict")),
-                                         ("at_all_cost", LexMPC("at_all_cost")),
-                                         ("weighted", WeightedMPC())]
-    for name, ctrl in candidates:
-        ctrl.plan(11.11, 0.0, 11.11, 30.0)  # build the cached structures outside the timing
-        ms, plans = _time_calls(
-            lambda s, c=ctrl: c.plan(s.speed, s.accel, s.desired_speed, s.obstacle), states)
-        ours[name] = (ms, [p.accel[1:-1] for p in plans])
-        statuses = {p.status for p in plans}
-        rows.append({"formulation": name, "implementation": "lexbus", "calls": len(states),
-                     "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+    makers: list[tuple[str, Any]] = [("strict", lambda: LexMPC("strict")),
+                                     ("at_all_cost", lambda: LexMPC("at_all_cost")),
+                                     ("weighted", WeightedMPC)]
+    for name, make in makers:
+        times, ratios, statuses = [], [], set()
+        for r, run_states in enumerate(runs):
+            ctrl = make()
+            ctrl.plan(11.11, 0.0, 11.11, 30.0)  # build the cached structures outside the timing
+            ms, plans = _time_calls(
+                lambda s, c=ctrl: c.plan(s.speed, s.accel, s.desired_speed, s.obstacle),
+                run_states)
+            if r == 0:
+                ours[name] = (ms, [p.accel[1:-1] for p in plans])
+            times.append(ms)
+            ratios.append(float(np.percentile(ms, 99) / np.median(ms)))
+            statuses |= {p.status for p in plans}
+        ms = np.concatenate(times)
+        med, p99 = float(np.median(ms)), float(np.percentile(ms, 99))
+        rows.append({"formulation": name, "implementation": "lexbus", "calls": len(ms),
+                     "runs": repeats, "median_ms": med, "p99_ms": p99,
+                     "p99_over_median": p99 / med, "run_p99_over_median": ratios,
                      "statuses": sorted(statuses)})
         if progress:
-            print(f"  lexbus {name:12s} median {np.median(ms):8.3f} ms  "
-                  f"p99 {np.percentile(ms, 99):8.3f} ms  statuses {sorted(statuses)}")
+            per_run = ", ".join(f"{x:.1f}" for x in ratios)
+            print(f"  lexbus {name:12s} median {med:8.3f} ms  p99 {p99:8.3f} ms  "
+                  f"(p99/median {p99 / med:.1f}; per run {per_run})  statuses {sorted(statuses)}")
     if n_cvxpy <= 0:
         return rows
     try:

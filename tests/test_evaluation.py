@@ -269,3 +269,20 @@ def test_cli_writes_table_csv_json_and_figures(tmp_path, capsys) -> None:
     assert "lexmpc-strict" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         benchmark.main(["--suite", "nowhere"])
+
+
+def test_mpc_perf_benchmark_pools_fresh_runs() -> None:
+    # Tiny budget: two runs of 15 states per formulation; each run a fresh controller on its
+    # own states, the median and p99 over all calls, one p99/median per run.
+    from evaluation.perf_mpc import random_states, run_mpc_benchmark
+
+    rows = run_mpc_benchmark(15, 0, seed=5, progress=False, repeats=2)
+    assert [r["formulation"] for r in rows] == ["strict", "at_all_cost", "weighted"]
+    for r in rows:
+        assert r["calls"] == 30 and r["runs"] == 2 and len(r["run_p99_over_median"]) == 2
+        assert 0.0 < r["median_ms"] <= r["p99_ms"]
+        assert r["p99_over_median"] == pytest.approx(r["p99_ms"] / r["median_ms"])
+        assert r["statuses"] and set(r["statuses"]) <= {"optimal", "inaccurate", "infeasible"}
+    assert random_states(15, 5) != random_states(15, 6)
+    with pytest.raises(ValueError, match="repeats"):
+        run_mpc_benchmark(5, 0, repeats=0, progress=False)
