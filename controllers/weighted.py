@@ -102,8 +102,21 @@ one whose multiplier reaches zero first; least index among ties), up to ``walk_m
 changes. Its final active set goes through the same region computation and check at theta as
 every solver result (slacks to 1e-9, multipliers to 2e-8) and is cached; a plan whose basis
 fails the certificate is certified as the polish's are (the active-set method at the paper's
-alpha must not move it). The walk costs ~12-20 us plus ~3.5-4 us per change (compiled,
+alpha must not move it). The walk starts from the region's stored Cholesky factor of its
+M[a, a] (no refactoring) and costs ~12-20 us plus ~3.5-5 us per change (compiled,
 :func:`controllers.weighted_polish.walk_kernel`), the whole miss ~0.1-0.3 ms instead of 1-4 ms.
+
+Seeded regions
+--------------
+A miss walks from the least violated cached region, and the walk is long when that region is
+far: the first misses on a new grid, when the only region is that of the first plan, took
+20-38 changes. So when a grid's QP is built, the regions of a fixed grid of canonical braking
+states are cached first (``WeightedSettings.seed_regions``, :meth:`_WeightedQP.seed_states`:
+5 speeds x cruising or comfortable braking x no obstacle or one at 5 distances, all derived
+from ``BusParams``; 60 states, ~34 distinct regions on the paper's grid, ~5-10 ms per grid,
+solved as any plan is). Measured over 6 x 1000 states of ``python -m evaluation.perf mpc``:
+misses per 1000 plans 63 -> 31, walks of more than 10 changes 9 -> 2. The seeds are ordinary
+cache entries (least recently used ones are evicted), so the steady state is unchanged.
 
 When the walk fails (a start too ill-conditioned, a dependent row with nothing to replace, the
 step bound, a result that fails the check), proxsuite's vectors are updated and it starts from
@@ -120,19 +133,19 @@ system to ``feasibility_tol``, or stationarity and complementarity residuals dir
 proxsuite's own status is never trusted and its infeasibility detection is switched off (it
 flags feasible problems of this family).
 
-Measured on this 2-core machine (shared with other jobs, load ~1-2.5): ``python -m
-evaluation.perf mpc`` (1000 random states, ~94 % region hits): median 0.037-0.06 ms per plan
-(a hit ~35 us, of which the region scan ~17 us and the plan ~13 us). The misses (6.3 %, first
-visits of 63 regions) were proxsuite from the nearest region (~1.4 ms) or proxsuite + polish
-(2-4 ms), p99 2.1-3.2 ms (55-60x the median); the region walk now settles all of them (seeds
-0-2): 0.11-0.12 ms median, 0.12-0.14 ms mean (a walk of ~5 changes on average; ~25-30 of them
-for the first misses, when few regions are cached, ~0.2-0.3 ms), p99 0.15-0.18 ms alone in a
-process (4.1-4.8x the median) and 0.19-0.30 ms (4.3-6x; once 9.8x under a load spike) in
-the benchmark's own run, after LexMPC's: under 5x in about half of those runs only.
-In closed loop (``evaluation.benchmark`` paper, red-light, sudden-obstacle suites, 6 episodes
-each) the decision time has median 0.02-0.03 ms (most decisions follow the previous plan)
-and p99 0.3-0.45 ms (was 2.2-3.9 ms): what remains above that are the first plans on each new
-grid (no region to walk from: proxsuite) and walks that fail (proxsuite as before).
+Measured on this 2-core machine (shared with other jobs; its speed varies ~1.6x): ``python -m
+evaluation.perf mpc`` (3 runs of 1000 random states, each a fresh controller): median
+0.036-0.07 ms per plan (a hit: the region scan ~17 us, the plan ~13 us, the rest glue). The
+misses (~3 % after seeding, 6.3 % before; first visits of regions) were proxsuite from the
+nearest region (~1.4 ms) or proxsuite + polish (2-4 ms), p99 2.1-3.2 ms (55-60x the median);
+the region walk settles all of them, ~0.1-0.3 ms in the benchmark (the kernel's data is out
+of the CPU caches after the hits in between: 2-3x its cost when timed back to back). p99 /
+median of all calls: 4.0-4.4 over 5 invocations (each run's own 3.6-4.8, 15 runs); before the
+seeded regions 4.0-6.4 over single runs (under 5 in about half of the same-process A/B runs).
+In closed loop (``lexbus bench --controllers weighted-mpc --episodes 12``, 7 suites) the
+decision time has median 0.03-0.04 ms (most decisions follow the previous plan) and p99
+0.43-0.73 ms per suite (0.57-1.43 before the seeded regions, same episodes): what remains
+above that are walks that fail (proxsuite as before).
 
 Failures
 --------
