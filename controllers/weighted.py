@@ -381,21 +381,31 @@ def _region_kernel(kkt: tuple, pivot_tol: float, have_maps: bool, w_rows: np.nda
 
 @njit(cache=True, error_model="numpy")
 def _walk_region_kernel(M: np.ndarray, Dt: tuple, lfin: np.ndarray, ufin: np.ndarray,
-                        mult_unit: float, act0: np.ndarray, side0: np.ndarray, th0: np.ndarray,
-                        th: np.ndarray, max_steps: int, pivot_tol: float, kkt: tuple,
-                        w_rows: np.ndarray, w_sign: np.ndarray, zscale: float, slack_tol: float,
-                        mult_tol: float, store: tuple, r: int, count: int, const_tol: float,
-                        L0: np.ndarray, nL0: int) -> tuple:
-    """The region walk (:func:`controllers.weighted_polish.walk_kernel`) and, when it ends,
-    its final active set's region and check at th (:func:`_region_kernel`, with the walk's
-    Cholesky factor), in one call (:meth:`_WeightedQP._walk`). L0: the start region's
-    Cholesky factor in L0[:nL0, :nL0] (nL0 = 0: none).
+                        mult_unit: float, r0: int, th: np.ndarray, max_steps: int,
+                        pivot_tol: float, kkt: tuple, w_rows: np.ndarray, w_sign: np.ndarray,
+                        zscale: float, slack_tol: float, mult_tol: float, store: tuple, r: int,
+                        count: int, const_tol: float) -> tuple:
+    """The region walk (:func:`controllers.weighted_polish.walk_kernel`) from cached region
+    r0 (its theta_0, active set and Cholesky factor, from ``store``; r0 < 0: from the
+    equality alone at th, a walk of no step) and, when it ends, its final active set's
+    region and check at th (:func:`_region_kernel`, with the walk's Cholesky factor), in one
+    call (:meth:`_WeightedQP._walk`).
 
     Returns (walk status, steps, act, side, result, certified, const_min, total, exact); the
     last five are :func:`_region_kernel`'s (result ``_REJECT`` when the walk failed).
     """
     nz, q = kkt[6].shape  # Z0: nz x (p + 1)
     p = q - 1
+    th0_all, act_all, side_all, nact, L_all, nL = (store[6], store[7], store[8], store[9],
+                                                   store[12], store[13])
+    if r0 >= 0:
+        k0 = nact[r0]
+        act0, side0, th0 = act_all[r0, :k0], side_all[r0, :k0], th0_all[r0]
+        L0, nL0 = L_all[r0], nL[r0]
+    else:
+        act0 = np.zeros(1, dtype=np.int64)
+        side0 = np.zeros(1, dtype=np.int64)
+        th0, L0, nL0 = th, np.empty((0, 0)), 0
     status, act, side, steps, L = walk_kernel(M, Dt, lfin, ufin, mult_unit, nz, act0, side0,
                                               th0, th, max_steps, pivot_tol, L0, nL0)
     k = act.shape[0]
@@ -793,11 +803,10 @@ class _WeightedQP:
                                  self.dg, self.zscale)
         # Load the compiled walk now (once per process it costs ~10-50 ms), not at the first
         # miss: a walk of no step from the equality alone, nothing stored.
-        w, one = self.walker, np.zeros(1, dtype=np.int64)
-        _walk_region_kernel(w.M, w.Dt, w.lfin, w.ufin, w.mult_unit, one, one, np.zeros(p),
-                            np.zeros(p), 0, w.pivot_tol, w.kkt, self.w_rows, self.w_sign,
-                            self.zscale, 1e-9, 1e-10, self.regions.store, -1, 0,
-                            self.regions._CONST, self._L_work, 0)
+        w = self.walker
+        _walk_region_kernel(w.M, w.Dt, w.lfin, w.ufin, w.mult_unit, -1, np.zeros(p), 0,
+                            w.pivot_tol, w.kkt, self.w_rows, self.w_sign, self.zscale, 1e-9,
+                            1e-10, self.regions.store, -1, 0, self.regions._CONST)
         obstacle_rows = np.flatnonzero(self.kinds == "obstacle")
         self.polisher = ElasticPolish(
             H, self.A, self.C, np.isin(self.kinds, ("speed", "accel", "jerk")), self.lfin,
@@ -1146,16 +1155,13 @@ class _WeightedQP:
         certified); None when the walk failed or its result did not pass.
         """
         regions, w = self.regions, self.walker
-        k = int(regions.nact[r])
         slot, count = regions.slot()
         # The walk and the check of its result (as _region_of's), compiled in one call.
         status, steps, act, side, result, certified, const_min, total, exact = (
             _walk_region_kernel(
-                w.M, w.Dt, w.lfin, w.ufin, w.mult_unit, regions.act[r, :k],
-                regions.side[r, :k], regions.theta0[r], th, self.settings.walk_max_steps,
+                w.M, w.Dt, w.lfin, w.ufin, w.mult_unit, r, th, self.settings.walk_max_steps,
                 w.pivot_tol, w.kkt, self.w_rows, self.w_sign, self.zscale, 1e-9, 1e-10,
-                regions.store, slot, count, regions._CONST, regions.L[r],
-                int(regions.nL[r])))
+                regions.store, slot, count, regions._CONST))
         self.last_walk = (int(status), int(steps))
         if status != WALK_OK or result == _REJECT:
             return None, False
