@@ -112,11 +112,12 @@ A miss walks from the least violated cached region, and the walk is long when th
 far: the first misses on a new grid, when the only region is that of the first plan, took
 20-38 changes. So when a grid's QP is built, the regions of a fixed grid of canonical braking
 states are cached first (``WeightedSettings.seed_regions``, :meth:`_WeightedQP.seed_states`:
-5 speeds x cruising or comfortable braking x no obstacle or one at 5 distances, all derived
-from ``BusParams``; 60 states, ~34 distinct regions on the paper's grid, ~5-10 ms per grid,
+5 speeds x cruising or comfortable braking x no obstacle or one at 8 distances, all derived
+from ``BusParams``; 90 states, ~47 distinct regions on the paper's grid, ~10-20 ms per grid,
 solved as any plan is). Measured over 6 x 1000 states of ``python -m evaluation.perf mpc``:
-misses per 1000 plans 63 -> 31, walks of more than 10 changes 9 -> 2. The seeds are ordinary
-cache entries (least recently used ones are evicted), so the steady state is unchanged.
+misses per 1000 plans 63 -> 26, walks of more than 10 changes 9 -> 1.7. The seeds are
+ordinary cache entries (least recently used ones are evicted), so the steady state is
+unchanged.
 
 When the walk fails (a start too ill-conditioned, a dependent row with nothing to replace, the
 step bound, a result that fails the check), proxsuite's vectors are updated and it starts from
@@ -451,7 +452,7 @@ class WeightedSettings:
             region miss from the least violated cached region (0: no walk, every miss goes
             to proxsuite).
         seed_regions: when a grid's QP is built, cache the critical regions of the canonical
-            braking states (:meth:`_WeightedQP.seed_states`, 60 states, ~10 ms per grid), so
+            braking states (:meth:`_WeightedQP.seed_states`, 90 states, ~10-20 ms per grid), so
             that the first misses walk from a nearby region instead of from the only one
             there is (module docstring, "Seeded regions").
     """
@@ -821,18 +822,26 @@ class _WeightedQP:
     def seed_states(self) -> list[tuple[float, float, float, float | None]]:
         """The canonical braking states (v_0, a_0, v_des, obstacle) whose regions seed the cache.
 
-        A grid over the bus's envelope, derived from its constants, not from any benchmark:
-        speeds 0.2, 0.4, .., 1.0 v_max, cruising (a_0 = 0) or braking comfortably (a_0 = -a_c),
-        asked for v_max, with no obstacle or a static one at 0.25, 0.5, 0.75, 1 and 2 times
-        the comfortable stopping distance from v_max, d = v_max^2 / (2 a_c): 60 states (~34
-        distinct regions on the paper's grid).
+        Derived from the bus constants, not from any benchmark: speeds v_0 = 0.2, 0.4, .., 1.0
+        v_max, cruising (a_0 = 0) or braking comfortably (a_0 = -a_c), asked for v_max, with
+        no obstacle, or a static one at 0.25, 0.5, 0.75, 1 and 2 times the comfortable
+        stopping distance from v_max, d = v_max^2 / (2 a_c), or at 0.35, 0.45 and 0.55 times
+        the state's own, v_0^2 / (2 a_c) (where a_max braking and collision slacks take over:
+        the misses that walked longest were there). 90 states, ~47 distinct regions on the
+        paper's grid.
         """
         p = self.params
         vmax, a_c = p.max_speed, p.comfort_accel
         d = vmax * vmax / (2.0 * a_c)
-        return [(f * vmax, a0, vmax, None if o is None else o * d)
-                for f in (0.2, 0.4, 0.6, 0.8, 1.0) for a0 in (-a_c, 0.0)
-                for o in (None, 0.25, 0.5, 0.75, 1.0, 2.0)]
+        states: list[tuple[float, float, float, float | None]] = []
+        for f in (0.2, 0.4, 0.6, 0.8, 1.0):
+            v0 = f * vmax
+            own = v0 * v0 / (2.0 * a_c)
+            for a0 in (-a_c, 0.0):
+                states.append((v0, a0, vmax, None))
+                states += [(v0, a0, vmax, o * d) for o in (0.25, 0.5, 0.75, 1.0, 2.0)]
+                states += [(v0, a0, vmax, o * own) for o in (0.35, 0.45, 0.55)]
+        return states
 
     def seed(self) -> int:
         """Cache the regions of :meth:`seed_states` (solved as any plan); returns the number

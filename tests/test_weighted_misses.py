@@ -27,7 +27,7 @@ from controllers.weighted_polish import (
 )
 
 ENV_BOUNDS = ((-6.5, 1.5), 10.0)  # accel bounds (m/s^2) and jerk bound (m/s^3) of the env
-# Every miss to proxsuite (+ polish), as before the walk (no seeded regions: 60 proxsuite solves
+# Every miss to proxsuite (+ polish), as before the walk (no seeded regions: 90 proxsuite solves
 # per grid otherwise).
 NO_WALK = WeightedSettings(walk_max_steps=0, seed_regions=False)
 NO_CACHE = WeightedSettings(max_regions=0)  # no regions at all: proxsuite from scratch
@@ -299,13 +299,13 @@ def test_regions_keep_the_cholesky_factor_the_walk_starts_from() -> None:
 def test_seeded_regions_shorten_the_first_misses() -> None:
     # A new grid caches the regions of the canonical braking states: they are region hits at
     # once, and the perf benchmark's first states miss less and walk shorter than without
-    # them (measured over 6 x 1000 states: misses 63 -> 51, walks of > 10 changes 9 -> 5
+    # them (measured over 6 x 1000 states: misses 63 -> 26, walks of > 10 changes 9 -> 1.7
     # per 1000), with the same plans.
     seeded, bare = _mpcs(None, UNSEEDED)
     for m in (seeded, bare):
         m.plan(11.11, 0.0, 11.11, 30.0)
     q, qb = seeded._qp(None), bare._qp(None)
-    assert qb.regions.count == 1 and q.regions.count >= 12
+    assert qb.regions.count == 1 and q.regions.count >= 30
     hits = seeded.stats["region"]
     for v0, a0, vdes, obs in q.seed_states():
         seeded.plan(v0, a0, vdes, obs)
