@@ -141,9 +141,10 @@ misses (~3 % after seeding, 6.3 % before; first visits of regions) were proxsuit
 nearest region (~1.4 ms) or proxsuite + polish (2-4 ms), p99 2.1-3.2 ms (55-60x the median);
 the region walk settles all of them, ~0.1-0.3 ms in the benchmark (the kernel's data is out
 of the CPU caches after the hits in between: ~1.5x its cost when timed back to back, and the
-region's storage ~20 us). p99 / median of all calls: 3.6-4.8 over 14 invocations (each run's
-own 3.4-5.8, 2 of 42 runs above 5); before the seeded regions 4.0-6.4 over single runs
-(under 5 in about half of the same-process A/B runs). What is left in the tail: walks of
+region's storage ~20 us). p99 / median of all calls: 3.4-4.6 over 10 invocations (each run's
+own 3.3-4.6, none of 30 above 5; 3.6-4.8 with the first 60 seeds, 2 of 42 runs above 5);
+before the seeded regions 4.0-6.4 over single runs (under 5 in about half of the
+same-process A/B runs). What is left in the tail: walks of
 15-30 changes from a far region (~5 per 1000 plans; no cheap choice of start shortens them:
 restarting from a second candidate after a few changes measured worse) and the fixed cost of
 any miss (~3x a hit: the walk's start, the region's maps and rows, their storage).
