@@ -421,9 +421,13 @@ def _walk_region_kernel(M: np.ndarray, Dt: tuple, lfin: np.ndarray, ufin: np.nda
     X = np.empty((nz, q))
     Lam = np.empty((k, q))
     W = np.empty((w_rows.shape[0] + k - 1, p))
+    # Runtime booleans (the maps are to be computed; the walk's factor is there), not the
+    # literals False / True: those would compile _region_kernel and kkt_kernel a second time
+    # for Literal[bool] arguments (~10 s at a first run).
+    have_L = status == WALK_OK
     result, certified, cmin, total = _region_kernel(
-        kkt, pivot_tol, False, w_rows, w_sign, X, Lam, act, side, th, zscale, mult_unit,
-        np.zeros(0), slack_tol, mult_tol, W, exact, store, r, count, const_tol, L, True)
+        kkt, pivot_tol, not have_L, w_rows, w_sign, X, Lam, act, side, th, zscale, mult_unit,
+        np.zeros(0), slack_tol, mult_tol, W, exact, store, r, count, const_tol, L, have_L)
     return status, steps, act, side, result, certified, cmin, total, exact
 
 

@@ -553,7 +553,9 @@ def _walk(M: np.ndarray, n2: np.ndarray, lo2: np.ndarray, up2: np.ndarray,
                     c_t[nc], c_row[nc], c_kind[nc], c_idx[nc] = ti, act[i], 0, i
                     nc += 1
                     best_t = min(best_t, ti)
-        best, kind, best_row = -1, 0, nrow
+        # np.int64(-1), not -1: a literal that reaches a call types it as Literal[int](-1)
+        # and compiles the callee a second time (~seconds at the first run).
+        best, kind, best_row = np.int64(-1), 0, nrow
         if best_t < 1.0:
             for c in range(nc):
                 if c_t[c] <= best_t + tie and c_row[c] < best_row:
@@ -604,7 +606,7 @@ def _walk(M: np.ndarray, n2: np.ndarray, lo2: np.ndarray, up2: np.ndarray,
             r = kind * side[i] * coef[i]
             if r > 1e-9 * cmax:
                 tau = min(tau, max(side[i] * lam[i], 0.0) / r)
-        out = -1
+        out = np.int64(-1)  # not a literal (see best)
         for i in range(1, k):  # least index among ties, as above
             r = kind * side[i] * coef[i]
             if r > 1e-9 * cmax and max(side[i] * lam[i], 0.0) / r <= tau + 1e-9 * mult_unit:
