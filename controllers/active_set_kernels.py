@@ -232,7 +232,9 @@ def _initial_working_set(C: np.ndarray, init_rows: np.ndarray, init_sides: np.nd
     excluded = np.zeros(ng, dtype=np.bool_)
     q = np.zeros((n, n))
     r = np.zeros((n, n))
-    k = 0
+    # np.int64 sentinels and counters, not literals: a literal that reaches a compiled call
+    # types the argument as Literal[int] and compiles the callee a second time.
+    k = np.int64(0)
     for kk in range(init_rows.size):
         k = _add_row(A, rows, sides, k, init_rows[kk], init_sides[kk], C, g_up, g_lo, excluded)
     if q0.shape[0] == n:
@@ -309,7 +311,7 @@ def chain_kernel(
                 # Swap out the constraint row with the largest coefficient in c_prev's
                 # expansion: the span (hence point and null space) stays the same.
                 coef = _back_substitute(r, k, w1)
-                best, best_val, coef_max = -1, 0.0, 0.0
+                best, best_val, coef_max = np.int64(-1), 0.0, 0.0
                 for kk in range(k):
                     a = abs(coef[kk])
                     if a > coef_max:
@@ -356,7 +358,7 @@ def chain_kernel(
                 for i in range(k):
                     w1[i] *= -2.0 * res
                 mu = _back_substitute(r, k, w1)
-                worst, worst_val = -1, -1e-10 * (1.0 + 2.0 * abs(res) * c_inf)
+                worst, worst_val = np.int64(-1), -1e-10 * (1.0 + 2.0 * abs(res) * c_inf)
                 for kk in range(k):
                     if sides[kk] != 0 and sides[kk] * mu[kk] < worst_val:
                         worst, worst_val = kk, sides[kk] * mu[kk]
@@ -540,7 +542,7 @@ def active_set_kernel(
                     s -= q[i, jj] * grad[i]
                 w1[jj] = s
             mu = _back_substitute(r, k, w1)
-            worst, worst_val = -1, -mu_scale * (1.0 + g_max)
+            worst, worst_val = np.int64(-1), -mu_scale * (1.0 + g_max)
             for kk in range(k):
                 if sides[kk] != 0 and sides[kk] * mu[kk] < worst_val:
                     worst, worst_val = kk, sides[kk] * mu[kk]
