@@ -229,15 +229,12 @@ def _scan_insert(buf: np.ndarray, sizes: np.ndarray, starts: np.ndarray, count: 
     for i in range(count):
         total += sizes[i]
     end = start + sizes[r]
-    new = max(nvar, 1, sizes[r])
+    new = max(nvar, 1, sizes[r])  # a region's columns never shrink
     shift = new - sizes[r]
-    for c in range(p):  # move the later regions' columns (rows of buf are contiguous)
-        row = buf[c]
-        if shift > 0:
+    if shift > 0:
+        for c in range(p):  # move the later regions' columns (rows of buf are contiguous)
+            row = buf[c]
             for col in range(total - 1, end - 1, -1):
-                row[col + shift] = row[col]
-        elif shift < 0:
-            for col in range(end, total):
                 row[col + shift] = row[col]
     rows = np.flatnonzero(varies)
     for c in range(p):  # row by row of buf: contiguous writes
