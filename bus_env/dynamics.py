@@ -18,7 +18,7 @@ Within a period the motion is split into constant-jerk *segments* at the exact i
 While at rest with a non-positive command the bus stays at rest with a = 0; a positive jerk starts
 it again. :meth:`LongitudinalDynamics.step` returns the list of segments
 ``(duration_s, accel_start, jerk)`` covering the period, which is what
-:class:`bus_env.passengers.PassengerPopulation` integrates.
+:class:`lexbus.bus_env.passengers.PassengerPopulation` integrates.
 
 Actuator realism (Sec. VI), off by default (:class:`ActuatorModel`): a pure delay on the commanded
 motion (jerk commands are applied ``delay`` s late, exactly, for any delay, multiple of the
@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from bus_env.params import BusParams
+from lexbus.bus_env.params import BusParams
 
 Segment = tuple[float, float, float]
 """One constant-jerk piece of motion: (duration_s, accel_start m/s^2, jerk m/s^3)."""

@@ -1,7 +1,8 @@
 """``BusDecel-v0``: a self-driving transit bus decelerating comfortably and safely.
 
-The Gymnasium environment around :mod:`bus_env.dynamics` (the bus), :mod:`bus_env.scenario`
-(the road) and :mod:`bus_env.passengers` (who stands inside). See :class:`BusDecelEnv`.
+The Gymnasium environment around :mod:`lexbus.bus_env.dynamics` (the bus),
+:mod:`lexbus.bus_env.scenario` (the road) and :mod:`lexbus.bus_env.passengers` (who stands inside).
+See :class:`BusDecelEnv`.
 """
 
 from __future__ import annotations
@@ -17,15 +18,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from bus_env.dynamics import (
+from lexbus.bus_env.dynamics import (
     LongitudinalDynamics,
     PhysicalLimits,
     Segment,
     make_actuator,
 )
-from bus_env.observation import OBSERVATION_FIELDS, ObservationView, observation_bounds
-from bus_env.params import BusParams
-from bus_env.scenario import (
+from lexbus.bus_env.observation import OBSERVATION_FIELDS, ObservationView, observation_bounds
+from lexbus.bus_env.params import BusParams
+from lexbus.bus_env.scenario import (
     PAPER_FIG9_TIME_LIMIT,
     PAPER_NOMINAL_SPEED,
     PAPER_ROUTE_LENGTH,
@@ -230,7 +231,7 @@ class BusDecelEnv(gym.Env):
 
     ## Arguments
 
-    `gym.make("bus_env:BusDecel-v0", config={...}, render_mode=None | "rgb_array" | "human")`;
+    `gym.make("lexbus:BusDecel-v0", config={...}, render_mode=None | "rgb_array" | "human")`;
     `config` is merged over `BusDecelEnv.default_config()` (nested dicts merged; unknown keys and
     bad values are a `ValueError` naming them):
 
@@ -360,7 +361,7 @@ class BusDecelEnv(gym.Env):
         pcfg = cfg["passengers"]
         self._passenger_config = None
         if pcfg is not None:
-            from bus_env.passengers import PassengerConfig
+            from lexbus.bus_env.passengers import PassengerConfig
 
             if not isinstance(pcfg, Mapping):
                 raise ValueError(f"config['passengers'] must be a dict or None, got {pcfg!r}")
@@ -377,7 +378,7 @@ class BusDecelEnv(gym.Env):
         self.dynamics = LongitudinalDynamics(self.limits, self.actuator, self.dt)
         self.passengers: Any = None
         if self._passenger_config is not None:
-            from bus_env.passengers import PassengerPopulation
+            from lexbus.bus_env.passengers import PassengerPopulation
 
             self.passengers = PassengerPopulation(self._passenger_config, self.params)
         sc = self._scenario_config
@@ -614,9 +615,9 @@ class BusDecelEnv(gym.Env):
         if self._renderer is None:
             r = self.config["render"]
             if r["viewer"] == "pygame":
-                from bus_env.render import BusRenderer as Renderer
+                from lexbus.bus_env.render import BusRenderer as Renderer
             else:
-                from bus_env.render_highway import HighwayRenderer as Renderer
+                from lexbus.bus_env.render_highway import HighwayRenderer as Renderer
             self._renderer = Renderer(r["width"], r["height"], r["view_behind"],
                                       r["view_ahead"], human=self.render_mode == "human",
                                       fps=self.metadata["render_fps"])

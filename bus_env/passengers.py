@@ -86,7 +86,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from bus_env.params import BusParams
+from lexbus.bus_env.params import BusParams
 
 __all__ = ["PassengerConfig", "PassengerPopulation", "PassengerReport"]
 

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bus_env.scenario import AMBER, RED
+from lexbus.bus_env.scenario import AMBER, RED
 
 _GRASS = (96, 140, 80)
 _ROAD = (70, 70, 74)

@@ -2,7 +2,7 @@
 this module on the first render only: importing highway-env imports pygame).
 
 ``BusDecel-v0`` has no highway-env road of its own, so :class:`HighwayScene` mirrors its world
-(:class:`bus_env.scenario.World`) on a straight one-lane highway-env road with a sidewalk, in
+(:class:`lexbus.bus_env.scenario.World`) on a straight one-lane highway-env road with a sidewalk, in
 what ``EnvViewer`` reads from an env (``config``, ``road``, ``vehicle``, ``observation_type``,
 ``action_type``): the route runs along +x (m), the lane centre is y = 0, the sidewalk is below
 it (y > 0 is down on screen).
@@ -36,7 +36,7 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
 
-from bus_env.scenario import AMBER, GREEN, RED
+from lexbus.bus_env.scenario import AMBER, GREEN, RED
 
 #: Bus width (m); its length is ``BusParams.length`` (12 m).
 BUS_WIDTH = 2.55
@@ -116,7 +116,7 @@ class HighwayScene:
 
     # ------------------------------------------------------------------ building
     def build(self, world: Any, bus_length: float) -> None:
-        """A fresh road for ``world`` (a :class:`bus_env.scenario.World`): lane, sidewalk,
+        """A fresh road for ``world`` (a :class:`lexbus.bus_env.scenario.World`): lane, sidewalk,
         stop lines, bus stops, terminal, people, the bus and (if any) the lead vehicle."""
         end = world.route_length
         x0 = -self.view_behind - bus_length - 50.0
@@ -238,7 +238,7 @@ class HighwayScene:
 
 class HighwayRenderer:
     """``BusDecelEnv``'s renderer through highway-env's ``EnvViewer`` (same interface as
-    :class:`bus_env.render.BusRenderer`: ``draw(env)`` and ``close()``).
+    :class:`lexbus.bus_env.render.BusRenderer`: ``draw(env)`` and ``close()``).
 
     ``draw`` returns the H x W x 3 uint8 image (``rgb_array``) or None after showing it in the
     window (``human``, at ``fps`` frames per second).

@@ -64,7 +64,7 @@ from typing import Any
 
 import numpy as np
 
-from bus_env.dynamics import Segment, state_at, time_at_position
+from lexbus.bus_env.dynamics import Segment, state_at, time_at_position
 
 INF = math.inf
 
@@ -543,7 +543,7 @@ class World:
 
         Returns the observation fields from ``obstacle_present`` to ``pedestrian_time_to_step_in``
         followed by ``light_is_amber``, ``stop_is_terminal``, ``dwell_remaining`` and the
-        ``pedestrian2_*`` fields (see :mod:`bus_env.observation`).
+        ``pedestrian2_*`` fields (see :mod:`lexbus.bus_env.observation`).
         """
         R = self.sensor_range
         # nearest obstacle: static ones and the lead vehicle's rear

@@ -23,11 +23,11 @@ from highway_env.envs.common.action import ActionType
 from highway_env.envs.common.graphics import EnvViewer
 from highway_env.envs.common.observation import ObservationType
 
-from bus_env.dynamics import LongitudinalDynamics, PhysicalLimits, Segment, make_actuator
-from bus_env.env import _DEFAULT_REWARD, _excess, _merge, _number
-from bus_env.observation import OBSERVATION_FIELDS, ObservationView, observation_bounds
-from bus_env.params import BusParams
-from bus_env.scenario import (
+from lexbus.bus_env.dynamics import LongitudinalDynamics, PhysicalLimits, Segment, make_actuator
+from lexbus.bus_env.env import _DEFAULT_REWARD, _excess, _merge, _number
+from lexbus.bus_env.observation import OBSERVATION_FIELDS, ObservationView, observation_bounds
+from lexbus.bus_env.params import BusParams
+from lexbus.bus_env.scenario import (
     PAPER_NOMINAL_SPEED,
     ObstacleSpawn,
     PedestrianSpawn,
@@ -35,8 +35,8 @@ from bus_env.scenario import (
     _check_range,
     _Spawn,
 )
-from bus_env.traffic_road import DEFAULT_ROAD, RouteFrame, TrafficRoad, parse_road
-from bus_env.traffic_vehicles import BusVehicle, RoadObstacle, RoadPedestrian, TrafficCar
+from lexbus.bus_env.traffic_road import DEFAULT_ROAD, RouteFrame, TrafficRoad, parse_road
+from lexbus.bus_env.traffic_vehicles import BusVehicle, RoadObstacle, RoadPedestrian, TrafficCar
 
 _INF = math.inf
 
@@ -366,7 +366,7 @@ class BusTrafficEnv(AbstractEnv):
         for key, value in cfg["reward"].items():
             _number(f"reward.{key}", value, allow_zero=True)
         self._w = {k: float(v) for k, v in cfg["reward"].items()}
-        from bus_env.passengers import PassengerConfig
+        from lexbus.bus_env.passengers import PassengerConfig
 
         self._passenger_config = self._passengers("passengers", cfg["passengers"],
                                                   PassengerConfig)
@@ -464,7 +464,7 @@ class BusTrafficEnv(AbstractEnv):
         lim, act = self.limits, self.actuator
         sim_dt = self.dt / self._substeps
         self.dynamics = LongitudinalDynamics(lim, act, sim_dt)
-        from bus_env.passengers import PassengerPopulation
+        from lexbus.bus_env.passengers import PassengerPopulation
 
         self.passengers = (PassengerPopulation(self._passenger_config, self.params)
                            if self._passenger_config is not None else None)

@@ -1,14 +1,15 @@
 """Road users of ``BusTraffic-v0``: the bus, highway-env IDM cars, obstacles and pedestrians.
 
 * :class:`BusVehicle` is a highway-env ``ControlledVehicle`` of 12 m x 2.55 m whose longitudinal
-  motion is :class:`bus_env.dynamics.LongitudinalDynamics` (BusDecel-v0's exact jerk dynamics):
-  the distance it covers along its lane in a period is exact; its lateral motion is highway-env's
-  steering control (``ControlledVehicle.steering_control``) through highway-env's kinematic
+  motion is :class:`lexbus.bus_env.dynamics.LongitudinalDynamics` (BusDecel-v0's exact jerk
+  dynamics): the distance it covers along its lane in a period is exact; its lateral motion is
+  highway-env's steering control (``ControlledVehicle.steering_control``) through highway-env's
+  kinematic
   bicycle model, integrated in the lane's frame over the exact distance covered:
   ``d lat = ds sin(psi + beta - theta_lane)``, ``d psi = ds sin(beta) / (L/2)``,
   ``beta = atan(tan(delta) / 2)``.
 * :class:`TrafficCar` is highway-env's ``IDMVehicle`` (IDM longitudinal, MOBIL lane changes) that
-  finds its lane and neighbours along the route (:class:`bus_env.traffic_road.TrafficRoad`),
+  finds its lane and neighbours along the route (:class:`lexbus.bus_env.traffic_road.TrafficRoad`),
   never reverses, and can brake hard (scheduled or at random, Poisson in time) and cut into the
   bus lane ahead of the bus.
 * :class:`RoadObstacle` (highway-env ``Obstacle``) is a static object in the lane;
@@ -74,7 +75,7 @@ class BusVehicle(FloatSteering, ControlledVehicle):
     """The ego bus (see module docstring).
 
     Attributes:
-        dynamics: its :class:`bus_env.dynamics.LongitudinalDynamics` (position = distance
+        dynamics: its :class:`lexbus.bus_env.dynamics.LongitudinalDynamics` (position = distance
             driven since the start, m).
         route_offset: route coordinate of the bus front at the start (m).
         lateral: offset of its centre from the bus lane's centre (m, positive right).
@@ -194,7 +195,7 @@ class BusTrailPoint:
 
 
 class TrafficCar(FloatSteering, IDMVehicle):
-    """A highway-env IDM car that lives on a :class:`bus_env.traffic_road.TrafficRoad`.
+    """A highway-env IDM car that lives on a :class:`lexbus.bus_env.traffic_road.TrafficRoad`.
 
     Behaviour beyond IDM/MOBIL, all off by default:
 

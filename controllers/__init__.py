@@ -3,12 +3,12 @@
 Every controller is a policy with stable-baselines3's ``predict`` signature.
 """
 
-from controllers.defensive import DefensiveConfig, DefensiveMPC, step_in_region
-from controllers.lexqp import Level, LexQP, LexSettings, LexSolution
-from controllers.mpc import LeadVehicle, LexMPC
-from controllers.plan import Plan
-from controllers.shield import MPCShield, ShieldConfig
-from controllers.weighted import WeightedMPC, WeightedSettings
+from lexbus.controllers.defensive import DefensiveConfig, DefensiveMPC, step_in_region
+from lexbus.controllers.lexqp import Level, LexQP, LexSettings, LexSolution
+from lexbus.controllers.mpc import LeadVehicle, LexMPC
+from lexbus.controllers.plan import Plan
+from lexbus.controllers.shield import MPCShield, ShieldConfig
+from lexbus.controllers.weighted import WeightedMPC, WeightedSettings
 
 __all__ = [
     "DefensiveConfig",

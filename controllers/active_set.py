@@ -13,7 +13,7 @@ previous level's solution, with the slacks at the current violation), which is e
 primal active-set method needs. It terminates at an exact vertex/face of the active set (round-off
 only), and warm-started with the previous solve's working set it typically needs 0-2 iterations
 in closed loop. proxsuite remains the solver of the single, well-posed QP (11) and is available
-to :class:`controllers.lexqp.LexQP` as ``backend="proxsuite"``.
+to :class:`lexbus.controllers.lexqp.LexQP` as ``backend="proxsuite"``.
 
 Method (Nocedal & Wright, *Numerical Optimization*, Alg. 16.3, null-space variant): keep a
 working set W of active bounds with linearly independent rows; step to the minimiser of the
@@ -31,7 +31,7 @@ the paper's LexPs), where each step has a closed form: :func:`solve_rank_one` (o
 and factorisation carried from task to task).
 
 Implementation: the iterations of :func:`solve_active_set` and :func:`solve_rank_one_chain`
-run compiled (:mod:`controllers.active_set_kernels`, numba), with the factorisation of the
+run compiled (:mod:`lexbus.controllers.active_set_kernels`, numba), with the factorisation of the
 working rows updated per change (a Householder reflection per added row, Givens rotations per
 removed one); the functions here prepare the working set and the one-sided rows and check
 the input. Measured on 1,000 random states of LexP (10): the chain from ~1.3 ms to ~0.05 ms
@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import lapack
 
-from controllers.active_set_kernels import active_set_kernel, chain_kernel
+from lexbus.controllers.active_set_kernels import active_set_kernel, chain_kernel
 
 
 @dataclass
@@ -489,7 +489,7 @@ def _one_sided_index(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``orig`` as an array and, per row of C, its upper-bound and lower-bound row of G
     (-1 if that bound is infinite): the index form of :func:`_one_sided`'s ``where`` that
-    :func:`controllers.active_set_kernels.chain_kernel` takes (cached with it)."""
+    :func:`lexbus.controllers.active_set_kernels.chain_kernel` takes (cached with it)."""
     key = ("index", id(where))
     entry = None if cache is None else cache.get(key)
     if entry is None or entry[0] is not where:

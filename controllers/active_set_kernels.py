@@ -1,6 +1,6 @@
-"""The compiled inner loops of :mod:`controllers.active_set`: :func:`chain_kernel` for
-:func:`~controllers.active_set.solve_rank_one_chain` and :func:`active_set_kernel` for
-:func:`~controllers.active_set.solve_active_set`.
+"""The compiled inner loops of :mod:`lexbus.controllers.active_set`: :func:`chain_kernel` for
+:func:`~lexbus.controllers.active_set.solve_rank_one_chain` and :func:`active_set_kernel` for
+:func:`~lexbus.controllers.active_set.solve_active_set`.
 
 Why compiled: the chain is ~30 active-set iterations per plan of the paper's LexP (10) on
 n = 10 variables and ~100 one-sided rows. Written with NumPy, each iteration is ~15 array calls
@@ -9,7 +9,7 @@ iteration, ~1.3 ms per plan, two thirds of a strict plan) dwarf the ~3,000 flops
 Compiled by numba (``cache=True``: once per installation, then loaded from ``__pycache__``) the
 whole chain costs tens of microseconds (the slack levels' general QPs, 2-3 ms in NumPy, likewise).
 The algorithm, working-set rules and tolerances are
-exactly those documented in :mod:`controllers.active_set`; only the
+exactly those documented in :mod:`lexbus.controllers.active_set`; only the
 factorisation differs in form: the full Q of A_W^T = Q [R; 0] is kept and updated by one
 Householder reflection per added row and by Givens rotations when a row leaves (O(n^2)
 each instead of a new factorisation), and projections are repeated when they cancel (see
@@ -266,7 +266,7 @@ def chain_kernel(
     max_iter: int,
     row_scale: float,
 ):
-    """The chain of :func:`~controllers.active_set.solve_rank_one_chain` from y = 0.
+    """The chain of :func:`~lexbus.controllers.active_set.solve_rank_one_chain` from y = 0.
 
     Args (arrays, float64 unless stated):
         cs, rs: (t, n) task rows and (t,) residuals at y = 0.
@@ -468,7 +468,7 @@ def active_set_kernel(
     q0: np.ndarray,
     r0: np.ndarray,
 ):
-    """The primal active-set method of :func:`~controllers.active_set.solve_active_set`.
+    """The primal active-set method of :func:`~lexbus.controllers.active_set.solve_active_set`.
 
     Args: H, g the objective; C the constraint rows; G, slack the one-sided rows and their
     slack h - G x0 (updated in place), orig/nu/g_up/g_lo as in :func:`chain_kernel`; x0 the

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from bus_env.params import BusParams
+from lexbus.bus_env.params import BusParams
 
 #: Length (m) assumed for a lead vehicle, whose rear the observation gives (a car).
 LEAD_VEHICLE_LENGTH = 4.5

@@ -1,8 +1,8 @@
 """The closed loop shared by the MPC controllers: observation in, normalised jerk out.
 
-:class:`ClosedLoopMPC` is the base of :class:`controllers.mpc.LexMPC` and
-:class:`controllers.weighted.WeightedMPC`. It turns an env observation (fields by name) into the
-world a plan is made for (desired speed, static obstacle, stop line, lead vehicle), decides
+:class:`ClosedLoopMPC` is the base of :class:`lexbus.controllers.mpc.LexMPC` and
+:class:`lexbus.controllers.weighted.WeightedMPC`. It turns an env observation (fields by name) into
+the world a plan is made for (desired speed, static obstacle, stop line, lead vehicle), decides
 whether the previous plan is still the one to follow, re-plans on the absolute 1 s grid with a
 shorter first interval (``controllers.motion.interval_grid``) when it is not, and turns the
 plan into the jerk that makes the acceleration follow the plan's piecewise-linear profile. A
@@ -24,15 +24,15 @@ from typing import Any
 
 import numpy as np
 
-from controllers.compensation import (
+from lexbus.controllers.compensation import (
     START_DISTANCE,
     ActuatorPredictor,
     make_predictor,
     resolve_compensation,
 )
-from controllers.curvature import add_curve_limits
-from controllers.motion import interval_grid, time_to_grid_point
-from controllers.plan import Plan
+from lexbus.controllers.curvature import add_curve_limits
+from lexbus.controllers.motion import interval_grid, time_to_grid_point
+from lexbus.controllers.plan import Plan
 
 
 @dataclass(frozen=True)
@@ -166,6 +166,26 @@ class ClosedLoopMPC:
         if env is not None:
             self._bind(env)
 
+    @property
+    def actuator_limits(self) -> tuple[tuple[float, float] | None, float | None]:
+        """``(accel_bounds, max_jerk)`` the plans respect: the bound env's actuator limits
+        ((min, max) m/s^2 and m/s^3), or ``(None, None)`` for the paper's problem alone."""
+        return self._accel_bounds, self._max_jerk
+
+    def set_actuator_limits(self, accel_bounds: tuple[float, float] | None,
+                            max_jerk: float | None) -> None:
+        """Plan within these actuator limits (as :meth:`actuator_limits` returns them): used by a
+        controller that delegates to another one (a fallback, the defensive pair)."""
+        if accel_bounds is not None:
+            lo, hi = (_finite("accel_bounds", b) for b in accel_bounds)
+            if not lo < 0 < hi:
+                raise ValueError(f"accel_bounds must be (min < 0, max > 0), got {accel_bounds}")
+            accel_bounds = (lo, hi)
+        if max_jerk is not None and not _finite("max_jerk", max_jerk) > 0:
+            raise ValueError(f"max_jerk must be > 0, got {max_jerk}")
+        self._accel_bounds = accel_bounds
+        self._max_jerk = None if max_jerk is None else float(max_jerk)
+
     def _plan_policy(self, obstacle_is_person: bool) -> str:
         """The ``policy`` of the plan :meth:`plan` makes for this world."""
         raise NotImplementedError
@@ -221,7 +241,7 @@ class ClosedLoopMPC:
     def _world_from_observation(self, obs: np.ndarray) -> dict[str, Any]:
         """Desired speed and obstacles of one observation, as keyword arguments of plan();
         with curve speed limits when the observation previews the lane's curvature
-        (:func:`controllers.curvature.add_curve_limits`, nothing otherwise)."""
+        (:func:`lexbus.controllers.curvature.add_curve_limits`, nothing otherwise)."""
         def field(name: str) -> float:
             return self._field(obs, name)
 
@@ -346,7 +366,7 @@ class ClosedLoopMPC:
 
         With actuator compensation the plan is made, and followed, from the observation
         predicted ``delay`` s ahead, and the jerk leads it by the offset
-        (:mod:`controllers.compensation`).
+        (:mod:`lexbus.controllers.compensation`).
         """
         name = type(self).__name__
         if self.env is None:
@@ -385,4 +405,4 @@ class ClosedLoopMPC:
 
     def _forget_warm_starts(self) -> None:
         """Reset the warm starts the planner's solvers keep between plans
-        (:meth:`controllers.lexqp.LexQP.reset_warm_start`); nothing by default."""
+        (:meth:`lexbus.controllers.lexqp.LexQP.reset_warm_start`); nothing by default."""

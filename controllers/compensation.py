@@ -1,12 +1,12 @@
 """Pre-compensation of the actuator's delay and offset (Sec. VI) for the MPC controllers.
 
 The paper's bus tracks the commanded acceleration ``delay`` = 0.2 s late and ``offset`` =
-0.42 m/s^2 too strong (identified with eq. (12), :mod:`controllers.identification`), "so it
+0.42 m/s^2 too strong (identified with eq. (12), :mod:`lexbus.controllers.identification`), "so it
 stops earlier than planned, before its deceleration had returned to zero". Sec. VI concludes
 that both "should be easy to pre-compensate, so the bus would stop as planned". This module
 does it for every controller that plans from the observation.
 
-Actuator model (:class:`bus_env.dynamics.ActuatorModel`): the action is a jerk; its integral
+Actuator model (:class:`lexbus.bus_env.dynamics.ActuatorModel`): the action is a jerk; its integral
 is the *commanded* acceleration c(t) (the observation's ``accel_command``). The plant's drive
 acceleration is the command delayed, d(t) = c(t - delay), and the actual acceleration while
 moving is a(t) = d(t) - offset. At rest the offset is static friction (the bus starts when the
@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from bus_env.dynamics import advance, first_zero
+from lexbus.bus_env.dynamics import advance, first_zero
 
 #: A plan leaving rest with less acceleration than this (m/s^2) one period later is not lifted
 #: over the static friction: it only closes a round-off gap to the stop line it stands at (a

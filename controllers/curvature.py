@@ -36,9 +36,9 @@ Controllers whose ``plan()`` takes no ``curvature`` argument (the weighted QP (1
 conservative *desired-speed reduction* instead (:meth:`CurvePreview.advisory_speed`): the speed
 from which braking at ``advisory_ratio * a_c`` reaches every bin's limit at its start.
 
-In closed loop (:mod:`controllers.closed_loop`) the preview is read only when the observation has
-curvature fields; a plan that is being followed is re-solved as soon as its own positions and
-speeds violate a limit of the current preview (:meth:`CurvePreview.admits`).
+In closed loop (:mod:`lexbus.controllers.closed_loop`) the preview is read only when the
+observation has curvature fields; a plan that is being followed is re-solved as soon as its own
+positions and speeds violate a limit of the current preview (:meth:`CurvePreview.admits`).
 """
 
 from __future__ import annotations
@@ -53,8 +53,8 @@ from typing import Any
 
 import numpy as np
 
-from bus_env.params import BusParams
-from controllers.plan import Plan
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.plan import Plan
 
 FIELD_PATTERN = re.compile(r"^curvature_(\d+(?:\.\d+)?)m$")
 

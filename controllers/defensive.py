@@ -2,16 +2,16 @@
 
 The dual optimistic/pessimistic scheme of Sec. VII:
 
-* the **optimistic** MPC (a :class:`controllers.mpc.LexMPC` with the user's policy) assumes the
-  next pedestrian stays on the sidewalk; if its plan has the bus front beyond the pedestrian's
+* the **optimistic** MPC (a :class:`lexbus.controllers.mpc.LexMPC` with the user's policy) assumes
+  the next pedestrian stays on the sidewalk; if its plan has the bus front beyond the pedestrian's
   position by the time the pedestrian could be in the lane (``pedestrian_time_to_step_in``), the
   pedestrian can only step in behind the bus (regions II-IV of Fig. 8) and the plan is taken;
 * otherwise the **pessimistic** MPC assumes the pedestrian steps in: the pedestrian is an
   obstacle at ``pedestrian_distance`` for every grid time t_k >= time_to_step_in, and only the
   passenger-safety limit a_max bounds |a| (not the comfort limit a_c). That is LexP (3)-(7)
   with a_c := a_max (``LexMPC("comfort", params=params.with_changes(comfort_accel=a_max))``)
-  fed with a time-varying obstacle bound, built here on :class:`controllers.lexqp.LexQP` and
-  :class:`controllers.motion.AffineMotion` since the bound differs per boundary. Keeping that
+  fed with a time-varying obstacle bound, built here on :class:`lexbus.controllers.lexqp.LexQP` and
+  :class:`lexbus.controllers.motion.AffineMotion` since the bound differs per boundary. Keeping that
   plan feasible keeps one option to avoid the collision (regions I-II).
 
 Beyond the paper, which considers the next pedestrian only, the pedestrian behind it
@@ -37,13 +37,13 @@ from typing import Any
 
 import numpy as np
 
-from bus_env.params import BusParams
-from controllers.closed_loop import creep_guard, world_from_observation
-from controllers.compensation import ActuatorPredictor, make_predictor
-from controllers.lexqp import Level, LexQP, LexSettings
-from controllers.motion import AffineMotion, interval_grid, time_to_grid_point
-from controllers.mpc import POLICIES, LeadVehicle, LexMPC, lead_vehicle_bound
-from controllers.plan import Plan
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.closed_loop import creep_guard, world_from_observation
+from lexbus.controllers.compensation import ActuatorPredictor, make_predictor
+from lexbus.controllers.lexqp import Level, LexQP, LexSettings
+from lexbus.controllers.motion import AffineMotion, interval_grid, time_to_grid_point
+from lexbus.controllers.mpc import POLICIES, LeadVehicle, LexMPC, lead_vehicle_bound
+from lexbus.controllers.plan import Plan
 
 REGIONS = ("I", "II", "III", "IV", "V")
 
@@ -177,7 +177,8 @@ class PessimisticPlanner:
         self._cache: dict[tuple[float, ...], tuple[AffineMotion, LexQP, np.ndarray]] = {}
 
     def reset_warm_starts(self) -> None:
-        """Forget the solvers' warm starts (:meth:`controllers.lexqp.LexQP.reset_warm_start`)."""
+        """Forget the solvers' warm starts
+        (:meth:`lexbus.controllers.lexqp.LexQP.reset_warm_start`)."""
         for _, solver, _ in self._cache.values():
             solver.reset_warm_start()
 
@@ -264,9 +265,9 @@ class DefensiveMPC:
         params: the bus constants.
         config: a :class:`DefensiveConfig` (its ``policy`` is replaced by ``policy``).
         compensation: actuator delay / offset pre-compensation as for
-            :class:`controllers.mpc.LexMPC` (``"auto"``: the env's actuator model; both plans
+            :class:`lexbus.controllers.mpc.LexMPC` (``"auto"``: the env's actuator model; both plans
             are made from the observation predicted ``delay`` s ahead,
-            :mod:`controllers.compensation`).
+            :mod:`lexbus.controllers.compensation`).
         speed_levels: the optimistic LexMPC's speed levels (``controllers.mpc``). Default
             ``"settling"``: the optimistic plan is followed between grid points (as LexMPC's
             closed loop does; re-planning every period cost ~5 ms per decision and a lag), and
@@ -313,7 +314,7 @@ class DefensiveMPC:
         self._predictor: ActuatorPredictor | None = None
         if env is not None:
             self._predictor = make_predictor(
-                compensation, env, self.dt, tuple(self._index), self.optimistic_env._accel_bounds,
+                compensation, env, self.dt, tuple(self._index), self.optimistic_env.actuator_limits[0],
                 cfg.lead_brake_decel)
         self.reset()
 

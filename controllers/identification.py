@@ -7,7 +7,7 @@ the measured acceleration over the recorded experiments, eq. (12):
     min_{o, d}  sum_k | a_des(t_k - d) - o - a_meas(t_k) |
 
 with ``d`` >= 0 the delay (s) and ``o`` the offset (m/s^2, the extra deceleration of
-:class:`bus_env.dynamics.ActuatorModel`: a_meas(t) = a_des(t - d) - o while moving). The
+:class:`lexbus.bus_env.dynamics.ActuatorModel`: a_meas(t) = a_des(t - d) - o while moving). The
 paper writes the same sum with the measured signal shifted forward, |x_des_k + x_c -
 x_meas_{k+d}|; shifting the *desired* signal back is the same model on the same samples, and
 interpolating the noise-free command instead of the noisy measurement keeps the objective
@@ -27,7 +27,7 @@ Algorithm (:func:`identify`):
    a fine scan (h / 10), then golden-section search to ``refine_tol``.
 4. Samples where the bus stands still are left out (there the offset is static friction, the
    measured acceleration is 0): those with ``speed <= 0`` if the log has speeds, else runs of
-   at least ``rest_run`` exact zeros (:func:`bus_env.actuator_log.rest_mask`).
+   at least ``rest_run`` exact zeros (:func:`lexbus.bus_env.actuator_log.rest_mask`).
 
 Uncertainty: a **moving-block bootstrap** -- the usable samples of each log are resampled in
 contiguous blocks of ``block`` s (which keeps the residuals' autocorrelation, e.g. of a
@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bus_env.actuator_log import ActuatorLog, rest_mask
+from lexbus.bus_env.actuator_log import ActuatorLog, rest_mask
 
 #: Fewest usable samples (moving, after the first ``max_delay``) a fit accepts.
 MIN_SAMPLES = 10
@@ -261,7 +261,7 @@ def identify(logs: ActuatorLog | Sequence[ActuatorLog],
     Raises ValueError for an empty list, a log that is too short (fewer than
     :data:`MIN_SAMPLES` moving samples after ``max_delay``) or whose desired acceleration is
     constant. Bad columns, NaNs and non-increasing times are rejected by
-    :class:`bus_env.actuator_log.ActuatorLog` itself.
+    :class:`lexbus.bus_env.actuator_log.ActuatorLog` itself.
     """
     s = settings or IdentificationSettings()
     if isinstance(logs, ActuatorLog):

@@ -32,12 +32,12 @@ How each solved level is fixed (so that later levels cannot degrade it):
 
 Speed: each level owns one QP object, created at its first use with the level's matrices (they
 depend on the structure alone) and afterwards given new vectors only. The default backend is the
-exact primal active-set method of :mod:`controllers.active_set`, started at the current point
+exact primal active-set method of :mod:`lexbus.controllers.active_set`, started at the current point
 (y = 0 in the level's null-space coordinates, slacks at the current violation: always feasible)
 with the working set of its previous solve and of the previous equality level. Why not proxsuite
 by default: on these degenerate levels it needed 1e4-1e5 iterations (0.2-10 s per plan of the
 paper's figures), flagged feasible levels infeasible and stopped up to 4e-2 m/s^2 away from the
-optimum (see :mod:`controllers.active_set`); ``LexSettings(backend="proxsuite")`` keeps it
+optimum (see :mod:`lexbus.controllers.active_set`); ``LexSettings(backend="proxsuite")`` keeps it
 available, warm-started with each level's previous duals and bounded in iterations. A level is
 skipped without any QP when it is trivially satisfied: zero violation at the current point, no
 remaining freedom, or (equality tasks) when the minimum-norm unconstrained correction is already
@@ -45,10 +45,10 @@ feasible. Every QP result is checked here (feasibility of the fixed bands, no de
 own objective) and rejected if it fails, keeping the previous, feasible point
 (``status == "inaccurate"``).
 
-Three things make the paper's hierarchies fast (``python -m evaluation.perf mpc``):
+Three things make the paper's hierarchies fast (``python -m lexbus.evaluation.perf mpc``):
 
 * **Runs of one-row equality tasks** (the N speed levels) are one active set,
-  :func:`controllers.active_set.solve_rank_one_chain`: each task's QP has rank-one curvature,
+  :func:`lexbus.controllers.active_set.solve_rank_one_chain`: each task's QP has rank-one curvature,
   so its step is closed-form, and the working set and its factorisation carry over from task
   to task (a solved task's row joins the working set for good, swapping out a constraint row
   that pinned it), instead of one QP per level in its own null space. The run's result is
@@ -61,8 +61,8 @@ Three things make the paper's hierarchies fast (``python -m evaluation.perf mpc`
 * **Candidate starts**: ``initial_guess`` may hold several rows; the solver starts from the
   lexicographically least violating of them and its default point (:meth:`LexQP._best_start`),
   so a candidate without violation lets the hard set and the slack levels be skipped without
-  any QP (LexMPC passes stopping profiles, :mod:`controllers.warm_start`). Each level's optimal
-  value is unique and fixed before the next, so the start changes the path, not the result.
+  any QP (LexMPC passes stopping profiles, :mod:`lexbus.controllers.warm_start`). Each level's
+  optimal value is unique and fixed before the next, so the start changes the path, not the result.
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ from typing import Literal
 import numpy as np
 import proxsuite
 
-from controllers.active_set import solve_active_set, solve_rank_one, solve_rank_one_chain
+from lexbus.controllers.active_set import solve_active_set, solve_rank_one, solve_rank_one_chain
 
 _PQP = proxsuite.proxqp
 _INF = np.inf
@@ -111,8 +111,8 @@ class LexSettings:
 
     Attributes:
         backend: QP solver of the levels: ``"active_set"`` (exact primal active set of
-            :mod:`controllers.active_set`, warm-started with each level's previous working set)
-            or ``"proxsuite"`` (proxsuite's dense QP, bounded iterations, results checked).
+            :mod:`lexbus.controllers.active_set`, warm-started with each level's previous working
+            set) or ``"proxsuite"`` (proxsuite's dense QP, bounded iterations, results checked).
         eps_abs: proxsuite's absolute KKT accuracy.
         max_iter: proxsuite iteration bound per level (a level that runs out is checked and
             either accepted, if feasible and not worse, or rejected).
@@ -122,7 +122,7 @@ class LexSettings:
             trivially satisfied and skipped.
         rank_tol: relative singular-value threshold for null spaces.
         rank_one: solve one-row equality tasks (the speed levels of the paper's LexPs) with
-            the closed-form rank-one active set :func:`controllers.active_set.solve_rank_one`
+            the closed-form rank-one active set :func:`lexbus.controllers.active_set.solve_rank_one`
             (active-set backend only); False uses the general QP path for them as well.
     """
 
@@ -281,7 +281,7 @@ class _ActiveSetLevelQP:
 
 class _RankOneLevelQP:
     """A one-row equality task's QP, (c^T y + r0)^2 over its null space, by
-    :func:`controllers.active_set.solve_rank_one`, warm-started with its working set."""
+    :func:`lexbus.controllers.active_set.solve_rank_one`, warm-started with its working set."""
 
     def __init__(self, c: np.ndarray, C: np.ndarray, settings: LexSettings) -> None:
         self.c, self.C = c, C

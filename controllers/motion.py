@@ -9,7 +9,7 @@ the interval boundaries instead of the jerks (13)/(14); for an interval of lengt
 
 which is exact for constant jerk (a_{k+1} - a_k)/h_k and much better conditioned. The intervals
 may differ in length: closed-loop MPC keeps its 1 s grid aligned to absolute time and shortens
-only the first interval (see :mod:`controllers.mpc`).
+only the first interval (see :mod:`lexbus.controllers.mpc`).
 
 Decision variables are u = (a_1, ..., a_{K-1}); a_0 is the measured acceleration and a_K = 0 is
 the terminal constraint (6). Every quantity q is returned as ``q = Q u + q_v v_0 + q_a a_0``.

@@ -1,7 +1,8 @@
 """The paper's lexicographic MPC of the bus: LexP (3)-(7), (8) and (10).
 
-Each policy is a hierarchy of :class:`controllers.lexqp.LexQP` levels over the accelerations
-u = (a_1, ..., a_{K-1}) of the acceleration parameterisation (15)/(16) (:mod:`controllers.motion`):
+Each policy is a hierarchy of :class:`lexbus.controllers.lexqp.LexQP` levels over the accelerations
+u = (a_1, ..., a_{K-1}) of the acceleration parameterisation (15)/(16)
+(:mod:`lexbus.controllers.motion`):
 
 =============== ================================================ ==============================
 policy          hard constraints (besides (5), (6))              levels, highest first
@@ -55,14 +56,14 @@ from typing import Any
 
 import numpy as np
 
-from bus_env.params import BusParams
-from controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
-from controllers.closed_loop import lead_vehicle_bound as lead_vehicle_bound  # re-exported
-from controllers.curvature import CurvePreview
-from controllers.lexqp import Level, LexQP, LexSettings, LexSolution
-from controllers.motion import AffineMotion, interval_grid
-from controllers.plan import Plan
-from controllers.warm_start import stop_profiles
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
+from lexbus.controllers.closed_loop import lead_vehicle_bound as lead_vehicle_bound  # re-exported
+from lexbus.controllers.curvature import CurvePreview
+from lexbus.controllers.lexqp import Level, LexQP, LexSettings, LexSolution
+from lexbus.controllers.motion import AffineMotion, interval_grid
+from lexbus.controllers.plan import Plan
+from lexbus.controllers.warm_start import stop_profiles
 
 POLICIES = ("strict", "at_all_cost", "comfort", "by_kind")
 #: ``"boundary"``: the paper's speed levels (v_k - v_des)^2 (3); ``"settling"``:
@@ -257,7 +258,7 @@ class LexMPC(ClosedLoopMPC):
             (m/s) and acceleration (m/s^2) stay this close to it and the world is unchanged.
         settings: numerical settings of the lexicographic solver.
         compensation: actuator delay / offset pre-compensation (Sec. VI,
-            :mod:`controllers.compensation`): ``"auto"`` (default: the env's actuator model,
+            :mod:`lexbus.controllers.compensation`): ``"auto"`` (default: the env's actuator model,
             nothing for an ideal one), ``None`` / ``"off"``, or an ``ActuatorModel``-like
             object (``delay`` s, ``offset`` m/s^2; e.g. an identified ``ActuatorEstimate``),
             a dict or a ``(delay, offset)`` pair.

@@ -4,8 +4,8 @@
 baseline, a uniformly random policy) drives; at every control period the shield asks one
 question: *after this action for one control period dt, does a continuation still exist that
 (1) avoids the collision and (2) respects the passenger-safety limit a_max?* It answers it with
-the lexicographic machinery of :mod:`controllers.lexqp`, on the acceleration parameterisation
-(15)/(16) of :mod:`controllers.motion`:
+the lexicographic machinery of :mod:`lexbus.controllers.lexqp`, on the acceleration parameterisation
+(15)/(16) of :mod:`lexbus.controllers.motion`:
 
 =========== ===================================================================================
 hard        0 <= v <= v_max at every boundary and mid-interval (5); the physical limits of the bus
@@ -39,8 +39,8 @@ policy level needs a QP), or from scratch when no continuation exists yet.
 Obstacles come from the observation fields by name: a static object or person at
 ``obstacle_distance``, the next stop line (red light, bus stop, terminal) at ``stop_distance``
 (``stop_lines=True``), and a lead vehicle bounded by its rear position under a worst-case braking
-assumption (:func:`controllers.mpc.lead_vehicle_bound`, braking at ``lead_brake_decel`` from now
-on). The ego state (time, speed, acceleration) is read from the env's ``info`` (float64) rather
+assumption (:func:`lexbus.controllers.mpc.lead_vehicle_bound`, braking at ``lead_brake_decel`` from
+now on). The ego state (time, speed, acceleration) is read from the env's ``info`` (float64) rather
 than from the float32 observation, so the previous continuation stays feasible to round-off.
 The model assumes the ideal actuator (no delay or offset, Sec. VI).
 
@@ -52,7 +52,7 @@ continuation, m^2; > 0 means a collision is unavoidable within the enforced limi
 ``shield_status`` and ``shield_time`` (s spent deciding). ``intervention_penalty`` is
 subtracted from the reward when the shield acts.
 
-    python -m controllers.shield --episodes 300     # the benchmark of issue 4 (both rates)
+    python -m lexbus.controllers.shield --episodes 300     # the benchmark of issue 4 (both rates)
 """
 
 from __future__ import annotations
@@ -68,12 +68,12 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from bus_env.params import BusParams
-from controllers.closed_loop import ROUND_OFF_JERK
-from controllers.lexqp import Level, LexQP, LexSettings
-from controllers.motion import AffineMotion, time_to_grid_point
-from controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
-from controllers.shield_kernels import continuation_candidates, first_certified
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.closed_loop import ROUND_OFF_JERK
+from lexbus.controllers.lexqp import Level, LexQP, LexSettings
+from lexbus.controllers.motion import AffineMotion, time_to_grid_point
+from lexbus.controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
+from lexbus.controllers.shield_kernels import continuation_candidates, first_certified
 
 MODES = ("project", "override")
 SAFETY_OPTIONS = ("hard", "last_resort", "off")
@@ -301,7 +301,7 @@ class ContinuationProblem:
                 ) -> int:
         """Index of the first candidate column (n, J) meeting every hard row, every inequality
         level exactly (within ``tolerance``) and v_K = 0; -1 if none (compiled, stopping at
-        the first certified column: :func:`controllers.shield_kernels.first_certified`)."""
+        the first certified column: :func:`lexbus.controllers.shield_kernels.first_certified`)."""
         ub = self._ub0 - (self._ubv * v0 + self._uba * a0)
         ub[self._coll] += x_obs
         return int(first_certified(self._G2, np.ascontiguousarray(cands, dtype=float), ub))
@@ -313,7 +313,7 @@ class ContinuationProblem:
         v_K = 0 restored by the closest change (in the Euclidean norm, within the acceleration
         bounds: water-filling) of the accelerations on a window of boundaries (the part of the
         plan still moving, the whole horizon, the next few boundaries). Columns of an (n, J)
-        array, computed by :func:`controllers.shield_kernels.continuation_candidates`."""
+        array, computed by :func:`lexbus.controllers.shield_kernels.continuation_candidates`."""
         const = float(self.eq_v * v0 + self.eq_a * a0)
         return continuation_candidates(np.ascontiguousarray(shifted, dtype=float), float(target),
                                        self.eq_row, const, float(self.cand_lo),
@@ -335,7 +335,7 @@ class MPCShield(gym.Wrapper):
     """Let any policy drive ``BusDecel-v0`` and change its action only when needed (Sec. IV).
 
     Args:
-        env: the env (``gym.make("bus_env:BusDecel-v0", ...)``, possibly wrapped).
+        env: the env (``gym.make("lexbus:BusDecel-v0", ...)``, possibly wrapped).
         mode: ``"project"`` or ``"override"`` (see :class:`ShieldConfig`).
         params: the bus constants (default: the env's).
         config: a :class:`ShieldConfig` or a dict of its fields; keyword overrides win.
@@ -638,10 +638,10 @@ def random_policy_benchmark(episodes: int = 300, shielded: bool = True, seed: in
     The world's obstacles appear at the end of a control period (``bus_env.scenario``), so the
     first observation after the appearance is the moment the controller could first react.
     """
-    import bus_env  # noqa: F401  (registers BusDecel-v0)
+    import lexbus  # noqa: F401  (registers BusDecel-v0)
 
     cfg = dict(BENCH_CONFIG if env_config is None else env_config)
-    env = gym.make("bus_env:BusDecel-v0", config=cfg)
+    env = gym.make("lexbus:BusDecel-v0", config=cfg)
     if shielded:
         env = MPCShield(env, params=params, config=dict(shield_config or {}))
     base = env.unwrapped
@@ -700,7 +700,7 @@ def random_policy_benchmark(episodes: int = 300, shielded: bool = True, seed: in
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m controllers.shield",
+        prog="python -m lexbus.controllers.shield",
         description="Random policy over random-obstacle episodes, with and without MPCShield: "
                     "collision rates and collisions the strict LexMPC could have avoided.")
     parser.add_argument("--episodes", type=int, default=300)

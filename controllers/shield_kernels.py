@@ -1,4 +1,4 @@
-"""The compiled candidate generator of the shield's fast path (:mod:`controllers.shield`).
+"""The compiled candidate generator of the shield's fast path (:mod:`lexbus.controllers.shield`).
 
 ``ContinuationProblem.candidates`` builds 8 cheap continuations per decision by water-filling a few
 accelerations; in NumPy that is ~80 small array calls (~130 us profiled, a sixth of a shielded
@@ -16,7 +16,7 @@ from numba import njit
 def continuation_candidates(shifted: np.ndarray, target: float, c: np.ndarray, const: float,
                             lo: float, hi: float) -> np.ndarray:
     """Columns (n, J) of continuations with a_1 = ``target`` (see
-    :meth:`controllers.shield.ContinuationProblem.candidates` for the construction)."""
+    :meth:`lexbus.controllers.shield.ContinuationProblem.candidates` for the construction)."""
     n = shifted.size
     last = 0
     for i in range(n):
@@ -73,9 +73,9 @@ def continuation_candidates(shifted: np.ndarray, target: float, c: np.ndarray, c
 @njit(cache=True, error_model="numpy")
 def first_certified(G: np.ndarray, cands: np.ndarray, ub: np.ndarray) -> int:
     """Index of the first column u of ``cands`` (n, J) with G u <= ub on every row, -1 if
-    none (:meth:`controllers.shield.ContinuationProblem.certify`). Columns are tried in order and a
-    column is left at its first violated row: the first candidates usually decide, so this
-    costs a fraction of the full product G @ cands."""
+    none (:meth:`lexbus.controllers.shield.ContinuationProblem.certify`). Columns are tried in
+    order and a column is left at its first violated row: the first candidates usually decide, so
+    this costs a fraction of the full product G @ cands."""
     m, n = G.shape
     for j in range(cands.shape[1]):
         ok = True

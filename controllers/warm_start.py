@@ -5,7 +5,7 @@ the length of the active-set path from the starting point to their optimal face:
 solver's default start (the minimum-norm accelerations with v_K = 0) a cold level takes 15-60
 iterations. But their optimum is very often a violation of zero (the obstacle can be avoided,
 comfortably or not), and then *any* point without violation is on the optimal face and the
-level needs no QP at all (:class:`controllers.lexqp.LexQP` skips a level that is already
+level needs no QP at all (:class:`lexbus.controllers.lexqp.LexQP` skips a level that is already
 satisfied). A bus that starts braking now and stops as soon as it can is the point most
 likely to have none: its positions are (near) the smallest any plan can reach.
 
@@ -18,7 +18,7 @@ decelerations from the comfort limit a_c to the policy's hard limit that avoids 
 (no collision and, at a_c, no comfort violation either: both slack levels are skipped), or the
 hardest one if none does (the start nearest to the comfort level's optimum among them).
 
-Measured over 400 random states of ``python -m evaluation.perf mpc``: slack-level QPs in
+Measured over 400 random states of ``python -m lexbus.evaluation.perf mpc``: slack-level QPs in
 (10) from 276 to 90, their active-set iterations from 6,400 to 1,600. The solver receives the
 profile as an extra candidate beside its default start and picks the lexicographically least
 violating one (hard constraints first, then the slack levels in order), so a candidate that

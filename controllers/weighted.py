@@ -1,7 +1,7 @@
 """The paper's single weighted QP (11), solved with proxsuite's dense QP: :class:`WeightedMPC`.
 
 Problem (11) over z = (u, s, w), u = (a_1..a_{K-1}) (acceleration parameterisation (15)/(16),
-:mod:`controllers.motion`), s = (s_1..s_{K-1}), w = (w_1..w_K)::
+:mod:`lexbus.controllers.motion`), s = (s_1..s_{K-1}), w = (w_1..w_K)::
 
     minimise  sum_k (w_k + alpha)^2 + (s_k + beta)^2
                     + gamma^(K-k+1/2) (v_{k-1/2} - v_des)^2 + gamma^(K-k) (v_k - v_des)^2
@@ -88,7 +88,7 @@ all of them picks the least violated region, whose full check decides (:class:`_
 
 The maps come from the range-space form of the KKT system (H is positive definite: M = [A; C]
 H^-1 [A; C]^T is formed once per grid, an active set costs the Cholesky factor of its k x k
-block and one step of iterative refinement, :class:`controllers.weighted_polish.RegionWalk`;
+block and one step of iterative refinement, :class:`lexbus.controllers.weighted_polish.RegionWalk`;
 its residuals are ~1e-16 relative, those of the LU of the full KKT matrix used before ~1e-11),
 compiled with the check at theta and the storage of the region (:func:`_region_kernel`); a set
 too ill-conditioned for it (a relative Cholesky pivot below 1e-10) gets the LU.
@@ -104,7 +104,8 @@ every solver result (slacks to 1e-9, multipliers to 2e-8) and is cached; a plan 
 fails the certificate is certified as the polish's are (the active-set method at the paper's
 alpha must not move it). The walk starts from the region's stored Cholesky factor of its
 M[a, a] (no refactoring) and costs ~12-20 us plus ~3.5-5 us per change (compiled,
-:func:`controllers.weighted_polish.walk_kernel`), the whole miss ~0.1-0.3 ms instead of 1-4 ms.
+:func:`lexbus.controllers.weighted_polish.walk_kernel`), the whole miss ~0.1-0.3 ms instead of 1-4
+ms.
 
 Seeded regions
 --------------
@@ -114,7 +115,7 @@ far: the first misses on a new grid, when the only region is that of the first p
 states are cached first (``WeightedSettings.seed_regions``, :meth:`_WeightedQP.seed_states`:
 5 speeds x cruising or comfortable braking x no obstacle or one at 8 distances, all derived
 from ``BusParams``; 90 states, ~47 distinct regions on the paper's grid, ~10-20 ms per grid,
-solved as any plan is). Measured over 6 x 1000 states of ``python -m evaluation.perf mpc``:
+solved as any plan is). Measured over 6 x 1000 states of ``python -m lexbus.evaluation.perf mpc``:
 misses per 1000 plans 63 -> 26, walks of more than 10 changes 9 -> 1.7. The seeds are
 ordinary cache entries (least recently used ones are evicted), so the steady state is
 unchanged.
@@ -125,14 +126,14 @@ the least violated region's primal-dual solution, then cold, each with a bounded
 (``max_iter`` x ``max_iter_in``, <= 200 iterations); each result is verified here: the KKT
 system of the active set its multipliers indicate must reproduce it to 1e-9 and meet every
 optimality condition (its region is cached). Otherwise the result is polished exactly by the
-primal active-set method of :mod:`controllers.active_set` (:mod:`controllers.weighted_polish`:
-projection onto the hinted hard rows, an elastic variable for what remains, so any iterate is a
-valid start), whose working set defines the region that is cached. Only when that fails without
-proving the hard set infeasible does proxsuite continue from its previous result with
-``long_max_iter`` x ``long_max_iter_in`` iterations, and its result is checked as before (KKT
-system to ``feasibility_tol``, or stationarity and complementarity residuals directly).
-proxsuite's own status is never trusted and its infeasibility detection is switched off (it
-flags feasible problems of this family).
+primal active-set method of :mod:`lexbus.controllers.active_set`
+(:mod:`lexbus.controllers.weighted_polish`: projection onto the hinted hard rows, an elastic
+variable for what remains, so any iterate is a valid start), whose working set defines the region
+that is cached. Only when that fails without proving the hard set infeasible does proxsuite
+continue from its previous result with ``long_max_iter`` x ``long_max_iter_in`` iterations, and its
+result is checked as before (KKT system to ``feasibility_tol``, or stationarity and complementarity
+residuals directly). proxsuite's own status is never trusted and its infeasibility detection is
+switched off (it flags feasible problems of this family).
 
 Measured on this 2-core machine (shared with other jobs; its speed varies ~1.6x): ``python -m
 evaluation.perf mpc`` (3 runs of 1000 random states, each a fresh controller): median
@@ -156,7 +157,8 @@ above that are walks that fail (proxsuite as before).
 Failures
 --------
 If no attempt gives a finite result meeting the hard constraints (|a| <= a_max, speed bounds,
-v_K = 0) within ``feasibility_tol``, the plan is :class:`controllers.mpc.LexMPC` ``"strict"``'s
+v_K = 0) within ``feasibility_tol``, the plan is :class:`lexbus.controllers.mpc.LexMPC`
+``"strict"``'s
 (10), which has the same hard set and returns the least-violating plan when it is infeasible:
 status ``"infeasible"`` (hard set infeasible, e.g. an initial deceleration the bound v >= 0
 cannot absorb) or ``"fallback"`` (proxsuite failed on a feasible problem). A result that meets
@@ -175,12 +177,12 @@ import numpy as np
 import proxsuite
 from numba import njit
 
-from bus_env.params import BusParams
-from controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
-from controllers.motion import AffineMotion, interval_grid
-from controllers.mpc import LexMPC
-from controllers.plan import Plan
-from controllers.weighted_polish import (
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
+from lexbus.controllers.motion import AffineMotion, interval_grid
+from lexbus.controllers.mpc import LexMPC
+from lexbus.controllers.plan import Plan
+from lexbus.controllers.weighted_polish import (
     WALK_OK,
     ElasticPolish,
     RegionWalk,
@@ -265,7 +267,7 @@ def _region_kernel(kkt: tuple, pivot_tol: float, have_maps: bool, w_rows: np.nda
     act, side: the active rows of [A; C] (act[0] = 0, the equality) and their sides (+1
     upper, -1 lower). X (nz x (p + 1)), Lam (k x (p + 1)): the KKT maps of theta and, last
     column, their derivatives with respect to the penalty scale: given (have_maps) or
-    computed here by :func:`controllers.weighted_polish.kkt_kernel` from kkt (with the
+    computed here by :func:`lexbus.controllers.weighted_polish.kkt_kernel` from kkt (with the
     Cholesky factor of M[act, act] in L when have_L, else computed into L, work space of at
     least k x k; result ``_ILL_CONDITIONED`` when it declines).
     Writes the region's rows W (the primal rows: for row j = w_rows[i] of [A; C] with sign
@@ -388,7 +390,7 @@ def _walk_region_kernel(M: np.ndarray, Dt: tuple, lfin: np.ndarray, ufin: np.nda
                         pivot_tol: float, kkt: tuple, w_rows: np.ndarray, w_sign: np.ndarray,
                         zscale: float, slack_tol: float, mult_tol: float, store: tuple, r: int,
                         count: int, const_tol: float) -> tuple:
-    """The region walk (:func:`controllers.weighted_polish.walk_kernel`) from cached region
+    """The region walk (:func:`lexbus.controllers.weighted_polish.walk_kernel`) from cached region
     r0 (its theta_0, active set and Cholesky factor, from ``store``; r0 < 0: from the
     equality alone at th, a walk of no step) and, when it ends, its final active set's
     region and check at th (:func:`_region_kernel`, with the walk's Cholesky factor), in one
@@ -982,7 +984,7 @@ class _WeightedQP:
                 b: np.ndarray, l: np.ndarray, u: np.ndarray) -> tuple[np.ndarray | None, bool]:
         """Exact solution from an approximate one by the active-set method, verified.
 
-        :mod:`controllers.weighted_polish` ends at an exact vertex/face of the QP; its
+        :mod:`lexbus.controllers.weighted_polish` ends at an exact vertex/face of the QP; its
         working set is then the active set of :meth:`_region` (exact KKT solution, region
         cached, certificate for (11)). Returns (solution or None, certified).
         """
@@ -1220,7 +1222,7 @@ class WeightedMPC(ClosedLoopMPC):
 
     Args:
         params: the bus constants (alpha, beta, gamma of (11) among them).
-        env: an env to drive (:meth:`predict`), as for :class:`controllers.mpc.LexMPC`.
+        env: an env to drive (:meth:`predict`), as for :class:`lexbus.controllers.mpc.LexMPC`.
         lead_brake_decel: worst-case braking of a lead vehicle (m/s^2).
         gap: distance kept to a lead vehicle (m).
         stop_margin: distance kept to static obstacles and stop lines in closed loop (m).
@@ -1228,7 +1230,7 @@ class WeightedMPC(ClosedLoopMPC):
             (m/s) and acceleration (m/s^2) stay this close to it and the world is unchanged.
         settings: numerical settings (:class:`WeightedSettings`).
         compensation: actuator delay / offset pre-compensation (Sec. VI,
-            :mod:`controllers.compensation`): ``"auto"`` (default: the env's actuator model,
+            :mod:`lexbus.controllers.compensation`): ``"auto"`` (default: the env's actuator model,
             nothing for an ideal one), ``None`` / ``"off"``, or an ``ActuatorModel``-like
             object (``delay`` s, ``offset`` m/s^2; e.g. an identified ``ActuatorEstimate``),
             a dict or a ``(delay, offset)`` pair.
@@ -1291,7 +1293,7 @@ class WeightedMPC(ClosedLoopMPC):
         if self._fallback is None:
             fb = LexMPC("strict", params=self.params, lead_brake_decel=self.lead_brake_decel,
                         gap=self.gap)
-            fb._accel_bounds, fb._max_jerk = self._accel_bounds, self._max_jerk
+            fb.set_actuator_limits(*self.actuator_limits)
             self._fallback = fb
         return self._fallback.plan(*args, **kwargs)
 

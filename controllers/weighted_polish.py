@@ -1,18 +1,18 @@
 """Exact finishing of QP (11) solves: the active-set polish and the region walk.
 
-Two exact active-set methods serve :class:`controllers.weighted.WeightedMPC`: the polish of an
-approximate proxsuite solution (:class:`ElasticPolish`, this docstring) and the *region walk*
+Two exact active-set methods serve :class:`lexbus.controllers.weighted.WeightedMPC`: the polish of
+an approximate proxsuite solution (:class:`ElasticPolish`, this docstring) and the *region walk*
 that settles a region miss from a cached critical region without any solver
 (:class:`RegionWalk`, :func:`walk_kernel`; see the last section).
 
-:class:`controllers.weighted.WeightedMPC` solves the rescaled QP (11) with proxsuite. On the
+:class:`lexbus.controllers.weighted.WeightedMPC` solves the rescaled QP (11) with proxsuite. On the
 states a closed loop visits most (at rest at a stop line, creeping to it, short first
 intervals) proxsuite's augmented-Lagrangian iterations converge slowly: thousands of inner
 iterations (0.1-1.5 s) for eps_abs = 1e-8, because the multipliers of the comfort / obstacle
 rows are ~2 alpha' = 2e5 and the speed rows v_{k/2} >= 0 are degenerate (at rest all 2K - 1 of
 them are active with K - 1 free accelerations). A few of its iterations still identify most of
 the active set, so its result, with a bounded iteration budget, is the warm start of
-:func:`controllers.active_set.solve_active_set`, which ends at an exact vertex/face.
+:func:`lexbus.controllers.active_set.solve_active_set`, which ends at an exact vertex/face.
 
 That method needs a feasible start, and a truncated proxsuite iterate is not: the hard rows
 (|a_k| <= a_max, 0 <= v_{k/2} <= v_max, v_K = 0, the jerk rows) may be violated. Two steps
@@ -26,12 +26,12 @@ make it feasible without changing the minimiser:
   The slacks s, w are set to the excesses of the plan (s_k = max(|a_k| - a_c, 0),
   w_k = max(x_k - x_obs,k, 0)), so the start is feasible for the elastic QP. With a penalty
   above the sum of the hard rows' multipliers (exact penalty, as in the module docstring of
-  :mod:`controllers.weighted`) its minimiser has tau = 0 and is the minimiser of (11) when the
-  hard set is feasible; tau > 0 at the end means an infeasible hard set (or a penalty too
+  :mod:`lexbus.controllers.weighted`) its minimiser has tau = 0 and is the minimiser of (11) when
+  the hard set is feasible; tau > 0 at the end means an infeasible hard set (or a penalty too
   small), and the caller falls back.
 
 The final working set (mapped back to the rows of (11)) is the active set whose KKT system
-the caller solves exactly and verifies (:meth:`controllers.weighted._WeightedQP._region`).
+the caller solves exactly and verifies (:meth:`lexbus.controllers.weighted._WeightedQP._region`).
 
 The region walk
 ---------------
@@ -47,7 +47,7 @@ there; a row that depends on the active ones (the speed and position rows of a b
 replaces the one whose multiplier reaches zero first as its own grows. Ties (degenerate
 vertices) go to the least row index, against cycling. The result at t = 1 is a candidate
 only: the caller computes its region exactly and checks it at theta as any solver result
-(:func:`kkt_kernel`, :func:`controllers.weighted._region_kernel`). Each change costs O(k^2 +
+(:func:`kkt_kernel`, :func:`lexbus.controllers.weighted._region_kernel`). Each change costs O(k^2 +
 m k) (k active rows, m rows): ~4 us compiled, against ~1-4 ms for proxsuite (+ polish).
 """
 
@@ -58,7 +58,7 @@ import math
 import numpy as np
 from numba import njit
 
-from controllers.active_set import solve_active_set
+from lexbus.controllers.active_set import solve_active_set
 
 
 class ElasticPolish:

@@ -1,7 +1,7 @@
 """Figures of a benchmark run (:func:`draw_all`).
 
 * ``metrics.png``: per-metric bars, one group per suite, one bar per controller, with the 95 %
-  confidence half-widths of :func:`evaluation.metrics.aggregate` as error bars;
+  confidence half-widths of :func:`lexbus.evaluation.metrics.aggregate` as error bars;
 * ``comfort-vs-safety.png``: per controller and suite, time above the comfort limit against
   the collision rate and passenger falls (lower left is better on both);
 * ``trajectories-<suite>.png``: speed and acceleration of every controller in the suite's first
@@ -20,7 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bus_env.params import BusParams  # noqa: E402
+from lexbus.bus_env.params import BusParams  # noqa: E402
 
 #: (row key, axis label) of the bar panels.
 BAR_METRICS: tuple[tuple[str, str], ...] = (
@@ -132,7 +132,7 @@ def draw_trajectories(trajectories: dict[tuple[str, str], dict[int, dict[str, li
 
 
 def draw_all(result: Any, folder: Path) -> list[Path]:
-    """Every figure of a :class:`evaluation.benchmark.BenchmarkResult` into ``folder``."""
+    """Every figure of a :class:`lexbus.evaluation.benchmark.BenchmarkResult` into ``folder``."""
     folder.mkdir(parents=True, exist_ok=True)
     paths = [draw_metric_bars(result.rows, folder / "metrics.png"),
              draw_comfort_safety(result.rows, folder / "comfort-vs-safety.png")]

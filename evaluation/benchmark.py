@@ -14,10 +14,10 @@ number of workers or the backend, so every backend returns the same numbers for 
 
 Output (``--out DIR``, default ``results/bench-<time>``): ``results.json`` (a list of rows, one
 per (controller, suite), with the keys of DESIGN.md §3 "Benchmark output" and more, see
-:func:`evaluation.metrics.aggregate`), ``results.csv``, ``episodes.csv`` (one line per
+:func:`lexbus.evaluation.metrics.aggregate`), ``results.csv``, ``episodes.csv`` (one line per
 episode), ``table.md``, ``summary.md`` (per controller, means over the suites),
 ``timing.csv`` (worker seconds and steps per controller and suite: where the time goes),
-``command.txt`` and the figures of :mod:`evaluation.bench_plots`.
+``command.txt`` and the figures of :mod:`lexbus.evaluation.bench_plots`.
 """
 
 from __future__ import annotations
@@ -42,14 +42,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from evaluation.metrics import EpisodeMetrics, EpisodeRecorder, aggregate
-from evaluation.registry import (
+from lexbus.evaluation.metrics import EpisodeMetrics, EpisodeRecorder, aggregate
+from lexbus.evaluation.registry import (
     CONTROLLERS,
     ControllerUnavailable,
     controller_names,
     get_controller,
 )
-from evaluation.suites import Episode, Suite, load_suites
+from lexbus.evaluation.suites import Episode, Suite, load_suites
 
 #: ``--quick``: these suites with this many test episodes each, every quick controller.
 QUICK_SUITES: tuple[str, ...] = ("paper", "sudden-obstacle", "lead-vehicle", "red-light",
@@ -388,7 +388,7 @@ def write_results(result: BenchmarkResult, out: Path, command: str,
     (out / "command.txt").write_text(command + "\n")
     written += [out / "table.md", out / "summary.md", out / "command.txt"]
     if plots and result.rows:
-        from evaluation.bench_plots import draw_all
+        from lexbus.evaluation.bench_plots import draw_all
 
         written += draw_all(result, out / "figures")
     return written

@@ -4,7 +4,7 @@ With the paper's actuator (``config["actuator"] = "paper"``: 0.2 s delay, 0.42 m
 deceleration) the strict LexMPC (10) drives
 
 * ``lexmpc-strict``: uncompensated (``compensation=None``), as the paper's bus did;
-* ``lexmpc-compensated``: ``compensation="auto"`` (:mod:`controllers.compensation`),
+* ``lexmpc-compensated``: ``compensation="auto"`` (:mod:`lexbus.controllers.compensation`),
 
 over two suites:
 
@@ -22,7 +22,8 @@ terminal within ``STOP_RANGE`` m, ground truth from the scenario description):
 * ``steps``: passenger recovery steps from ``STEP_WINDOW[0]`` s before to ``STEP_WINDOW[1]`` s
   after the stop.
 
-    python -m evaluation.compensation_eval [--suite paper,red-light] [--episodes 5] [--json F]
+    python -m lexbus.evaluation.compensation_eval [--suite paper,red-light] [--episodes 5] \
+        [--json F]
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from controllers.mpc import LexMPC
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.controllers.mpc import LexMPC
 
 #: Controllers compared: name -> LexMPC compensation option.
 CONTROLLERS: dict[str, Any] = {"lexmpc-strict": None, "lexmpc-compensated": "auto"}
@@ -209,7 +210,7 @@ def _fmt(x: Any) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m evaluation.compensation_eval",
+        prog="python -m lexbus.evaluation.compensation_eval",
         description="Uncompensated vs compensated LexMPC (strict) with the paper's actuator "
                     "(0.2 s, 0.42 m/s^2): stop error, stop jolt, passenger steps at stops.")
     parser.add_argument("--suite", default=",".join(SUITES),

@@ -1,6 +1,6 @@
 """``lexbus demo``: drive one episode of BusDecel-v0 with the lexicographic MPC, print metrics.
 
-    python -m evaluation.demo [--scenario paper-fig4] [--policy by_kind] [--seed 0]
+    python -m lexbus.evaluation.demo [--scenario paper-fig4] [--policy by_kind] [--seed 0]
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from bus_env.scenario import SCENARIO_NAMES
-from controllers.mpc import POLICIES, LexMPC
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.bus_env.scenario import SCENARIO_NAMES
+from lexbus.controllers.mpc import POLICIES, LexMPC
 
 
 def run_episode(scenario: str | None, policy: str, seed: int) -> dict[str, float]:

@@ -1,13 +1,13 @@
 """The paper's figures, from the open-loop plans and from closed-loop runs of BusDecel-v0.
 
-    python -m evaluation.figures paper [--out results/figures]
+    python -m lexbus.evaluation.figures paper [--out results/figures]
 
 writes ``paper-fig2.png`` ... ``paper-fig6.png``: position, speed and acceleration against time,
 as in the paper, with the open-loop plan at t = 0 (dashed) and the closed-loop trajectory of the
 env driven by the same controller (solid). Figs. 2-5 use LexMPC ((3), (3)+(7), (8), (10));
 Fig. 6 uses the weighted QP (11). Then ``paper-fig8.png`` (the step-in regions I-V at
 11.11 m/s) and ``paper-fig9.png`` (defensive driving past two pedestrians, closed loop), from
-:mod:`evaluation.figures_defensive`.
+:mod:`lexbus.evaluation.figures_defensive`.
 """
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from controllers.mpc import LexMPC
-from controllers.plan import Plan
-from controllers.weighted import WeightedMPC
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.controllers.mpc import LexMPC
+from lexbus.controllers.plan import Plan
+from lexbus.controllers.weighted import WeightedMPC
 
 
 @dataclass(frozen=True)
@@ -138,7 +138,7 @@ def paper_figures(out: Path, closed: bool = True,
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m evaluation.figures",
+        prog="python -m lexbus.evaluation.figures",
         description="Write figures as PNG files: the paper's (Figs. 2-6, 8, 9) and the "
                     "benchmark's (a quick benchmark run, `lexbus bench --quick`).")
     parser.add_argument("which", nargs="?", default="all", choices=["all", "paper", "bench"],
@@ -151,12 +151,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.which in ("all", "paper"):
         paper_figures(args.out, closed=not args.open_loop_only)
-        from evaluation.figures_defensive import defensive_figures
+        from lexbus.evaluation.figures_defensive import defensive_figures
 
         for path in defensive_figures(args.out):
             print(f"wrote {path}")
     if args.which in ("all", "bench"):
-        from evaluation import benchmark
+        from lexbus.evaluation import benchmark
 
         bench_argv = ["--quick", "--out", str(args.out / "bench")]
         if args.workers is not None:

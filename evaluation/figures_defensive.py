@@ -1,11 +1,11 @@
 """Figs. 8 and 9 of the paper (Sec. VII, defensive driving).
 
 * Fig. 8: the regions I-V of a possible step-in (time, distance) for a bus at 11.11 m/s
-  (:func:`controllers.defensive.step_in_region`), with the black line (constant speed) and the
-  blue curve (fastest stop under a_max, like Fig. 5).
+  (:func:`lexbus.controllers.defensive.step_in_region`), with the black line (constant speed) and
+  the blue curve (fastest stop under a_max, like Fig. 5).
 * Fig. 9: the ``paper-fig9`` scenario driven in closed loop by
-  :class:`controllers.defensive.DefensiveMPC`: x, v, a against time, the pedestrians' positions
-  and which plan (optimistic / pessimistic) was driven.
+  :class:`lexbus.controllers.defensive.DefensiveMPC`: x, v, a against time, the pedestrians'
+  positions and which plan (optimistic / pessimistic) was driven.
 
 ``defensive_figures(out)`` writes both (``paper-fig8.png``, ``paper-fig9.png``).
 """
@@ -18,21 +18,21 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from bus_env.params import BusParams
-from bus_env.scenario import (
+from lexbus.bus_env.params import BusParams
+from lexbus.bus_env.scenario import (
     PAPER_FIG9_PEDESTRIAN_1_DISTANCE,
     PAPER_FIG9_PEDESTRIAN_2_DISTANCE,
     PAPER_NOMINAL_SPEED,
 )
-from controllers.defensive import REGIONS, DefensiveMPC, step_in_region, stopping_distance_at
+from lexbus.controllers.defensive import REGIONS, DefensiveMPC, step_in_region, stopping_distance_at
 
 
 def fig9_run(params: BusParams | None = None) -> dict[str, np.ndarray]:
     """Closed loop of DefensiveMPC on ``paper-fig9``: time, position, speed, accel, choice, and
     the region (1..5, 0 if no pedestrian seen) of the next pedestrian at every control period."""
-    import bus_env  # noqa: F401
+    import lexbus  # noqa: F401
 
-    env = gym.make("bus_env:BusDecel-v0")
+    env = gym.make("lexbus:BusDecel-v0")
     ctrl = DefensiveMPC(env=env, params=params)
     view = env.unwrapped.observation_view
     obs, info = env.reset(seed=0, options={"scenario": "paper-fig9"})

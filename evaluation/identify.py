@@ -1,12 +1,12 @@
 """``lexbus identify``: the actuator's delay and offset from logs, eq. (12), and Fig. 7.
 
-    python -m evaluation.identify LOG [LOG ...] [--json] [--plot fig7.png]
-    python -m evaluation.identify simulate OUT.csv [--scenario paper-fig3] [--noise 0.05]
+    python -m lexbus.evaluation.identify LOG [LOG ...] [--json] [--plot fig7.png]
+    python -m lexbus.evaluation.identify simulate OUT.csv [--scenario paper-fig3] [--noise 0.05]
 
 A log is a CSV with header ``time,desired,measured`` (s, m/s^2, m/s^2; an optional ``speed``
 column, m/s, marks the samples at rest), as a logger on a real bus writes it
-(:mod:`bus_env.actuator_log`). Several logs are fitted together, as the paper fits "the whole
-set of recorded experiments". The fit is :func:`controllers.identification.identify`: the
+(:mod:`lexbus.bus_env.actuator_log`). Several logs are fitted together, as the paper fits "the whole
+set of recorded experiments". The fit is :func:`lexbus.controllers.identification.identify`: the
 L1-optimal offset for each delay is a median, the delay is searched on the log's time grid and
 refined below it by interpolation; the uncertainty is a moving-block bootstrap. ``--plot``
 draws Fig. 7's panels, one per log: the desired acceleration (black dots), the measured one
@@ -34,16 +34,16 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from bus_env.actuator_log import (
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.bus_env.actuator_log import (
     ActuatorLog,
     ActuatorLogger,
     read_actuator_log,
     write_actuator_log,
 )
-from bus_env.scenario import SCENARIO_NAMES
-from controllers.identification import ActuatorEstimate, IdentificationSettings, identify
-from controllers.mpc import POLICIES, LexMPC
+from lexbus.bus_env.scenario import SCENARIO_NAMES
+from lexbus.controllers.identification import ActuatorEstimate, IdentificationSettings, identify
+from lexbus.controllers.mpc import POLICIES, LexMPC
 
 
 def simulate_log(scenario: str = "paper-fig3", policy: str = "strict",
@@ -58,7 +58,7 @@ def simulate_log(scenario: str = "paper-fig3", policy: str = "strict",
     if not (math.isfinite(noise_std) and noise_std >= 0):
         raise ValueError(f"noise_std must be a finite number >= 0, got {noise_std!r}")
     if isinstance(actuator, str):
-        from bus_env.dynamics import actuator_preset
+        from lexbus.bus_env.dynamics import actuator_preset
 
         model = actuator_preset(actuator)
         act = {"delay": model.delay, "offset": model.offset, "noise_std": model.noise_std}
@@ -183,7 +183,7 @@ def _simulate_main(argv: Sequence[str]) -> int:
                         help="drive with the compensated LexMPC instead")
     parser.add_argument("--speed", action="store_true", help="also write a speed column")
     args = parser.parse_args(argv)
-    from bus_env.dynamics import actuator_preset
+    from lexbus.bus_env.dynamics import actuator_preset
 
     paper = actuator_preset("paper")
     act = {"delay": paper.delay if args.delay is None else args.delay,

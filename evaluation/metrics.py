@@ -46,10 +46,10 @@ from typing import Any
 
 import numpy as np
 
-from bus_env.params import BusParams
-from controllers.closed_loop import LeadVehicle
-from controllers.defensive import step_in_region
-from controllers.motion import time_to_grid_point
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.closed_loop import LeadVehicle
+from lexbus.controllers.defensive import step_in_region
+from lexbus.controllers.motion import time_to_grid_point
 
 #: Speed (m/s) at or below which the bus is at rest (the env's standstill hold is 1 mm/s).
 STANDSTILL_SPEED = 1e-3
@@ -132,7 +132,7 @@ class EpisodeRecorder:
         self.dt = float(dt)
         self._strict = None
         if avoidability:
-            from controllers.mpc import LexMPC
+            from lexbus.controllers.mpc import LexMPC
 
             self._strict = LexMPC("strict", params=params,
                                   env=None if env is None else env.unwrapped)

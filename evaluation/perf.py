@@ -1,4 +1,4 @@
-"""Performance benchmarks: ``python -m evaluation.perf <subcommand>``.
+"""Performance benchmarks: ``python -m lexbus.evaluation.perf <subcommand>``.
 
 Subcommands (others add theirs with :func:`build_parser`'s ``subparsers``):
 
@@ -7,13 +7,13 @@ Subcommands (others add theirs with :func:`build_parser`'s ``subparsers``):
   actions drawn beforehand (so the action sampler is not what is timed), and their ratio.
 * ``mpc``: time per ``plan()`` of LexMPC strict (10), at_all_cost (8) and WeightedMPC (11)
   over random states with obstacles (three runs of fresh controllers on 1000 states each),
-  against the same problems in cvxpy with parameters (:mod:`evaluation.perf_mpc`).
+  against the same problems in cvxpy with parameters (:mod:`lexbus.evaluation.perf_mpc`).
 * ``shield``: steps per second of ``BusDecel-v0`` wrapped in ``controllers.shield.MPCShield``
   (mode "project", a_max hard) driven by a uniformly random policy, for the default config
   (passengers on) and for the random-obstacle benchmark config; also the intervention rate and
   how often the LexQP had to be solved. Target: >= 1,000 steps/s.
 * ``traffic``: steps per second of ``BusTraffic-v0`` next to highway-env's ``highway-fast-v0``
-  in the same process, and their ratio (target >= 5; :mod:`evaluation.perf_traffic`).
+  in the same process, and their ratio (target >= 5; :mod:`lexbus.evaluation.perf_traffic`).
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def best_steps_per_second(env: Any, actions: Sequence[Any], seed: int, repeats: 
 
 
 def run_env(args: argparse.Namespace) -> dict[str, float]:
-    import bus_env  # noqa: F401  (registers BusDecel-v0)
+    import lexbus  # noqa: F401  (registers BusDecel-v0)
 
     bus = steps_per_second("BusDecel-v0", args.steps, args.seed, args.repeats)
     ref = steps_per_second("MountainCarContinuous-v0", args.steps, args.seed, args.repeats)
@@ -84,9 +84,9 @@ def shielded_steps_per_second(steps: int, seed: int = 0, repeats: int = 3,
     The shield's caches (one LexQP per grid structure) are warm after the first repeat, as in
     training; every repeat resets the env with a new seed.
     """
-    from controllers.shield import MPCShield
+    from lexbus.controllers.shield import MPCShield
 
-    env = MPCShield(gym.make("bus_env:BusDecel-v0", config=config or {}))
+    env = MPCShield(gym.make("lexbus:BusDecel-v0", config=config or {}))
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1.0, 1.0, size=(steps, 1)).astype(np.float32)
     best = 0.0
@@ -109,7 +109,7 @@ def shielded_steps_per_second(steps: int, seed: int = 0, repeats: int = 3,
 
 
 def run_shield(args: argparse.Namespace) -> dict[str, dict[str, float]]:
-    from controllers.shield import BENCH_CONFIG
+    from lexbus.controllers.shield import BENCH_CONFIG
 
     result = {
         "default": shielded_steps_per_second(args.steps, args.seed, args.repeats),
@@ -129,7 +129,7 @@ def run_shield(args: argparse.Namespace) -> dict[str, dict[str, float]]:
 
 def run_mpc(args: argparse.Namespace) -> list[dict[str, Any]]:
     """Median and p99 time per plan() over random states with obstacles, against cvxpy."""
-    from evaluation.perf_mpc import run_mpc_benchmark
+    from lexbus.evaluation.perf_mpc import run_mpc_benchmark
 
     rows = run_mpc_benchmark(args.states, args.cvxpy_states, args.seed, progress=not args.json,
                              repeats=args.repeats)
@@ -139,8 +139,8 @@ def run_mpc(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def run_traffic(args: argparse.Namespace) -> dict[str, Any]:
-    """BusTraffic-v0 steps/s next to highway-fast-v0 (:mod:`evaluation.perf_traffic`)."""
-    from evaluation.perf_traffic import run_traffic_benchmark
+    """BusTraffic-v0 steps/s next to highway-fast-v0 (:mod:`lexbus.evaluation.perf_traffic`)."""
+    from lexbus.evaluation.perf_traffic import run_traffic_benchmark
 
     result = run_traffic_benchmark(args.steps, args.highway_steps, args.seed, args.repeats)
     if args.json:
@@ -157,7 +157,7 @@ def run_traffic(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, Any]:
-    parser = argparse.ArgumentParser(prog="python -m evaluation.perf",
+    parser = argparse.ArgumentParser(prog="python -m lexbus.evaluation.perf",
                                      description="Performance benchmarks of lexbus.")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("env", help="env steps/s against MountainCarContinuous-v0",

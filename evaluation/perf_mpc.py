@@ -1,4 +1,4 @@
-"""``python -m evaluation.perf mpc``: time per ``plan()`` of the paper's MPC formulations.
+"""``python -m lexbus.evaluation.perf mpc``: time per ``plan()`` of the paper's MPC formulations.
 
 Times, over random states with obstacles, LexMPC strict (10), at_all_cost (8) and WeightedMPC
 (11), and in the same run the same problems written the way a careful Python user would: cvxpy
@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from bus_env.params import BusParams
-from controllers.motion import AffineMotion, interval_grid
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.motion import AffineMotion, interval_grid
 
 PAPER_MS = {"strict": 200.0, "weighted": 150.0}
 
@@ -152,8 +152,8 @@ def run_mpc_benchmark(n_states: int = 1000, n_cvxpy: int = 100, seed: int = 0,
     p99 rests on its 10 slowest calls, which a short slowdown of a shared machine moves).
     The cvxpy baseline solves the first run's first ``n_cvxpy`` states.
     """
-    from controllers.mpc import LexMPC
-    from controllers.weighted import WeightedMPC
+    from lexbus.controllers.mpc import LexMPC
+    from lexbus.controllers.weighted import WeightedMPC
 
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats!r}")

@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from evaluation.perf import best_steps_per_second
+from lexbus.evaluation.perf import best_steps_per_second
 
 
 def timed_steps(env_id: str, steps: int, seed: int = 0, repeats: int = 2,
@@ -49,7 +49,7 @@ def run_traffic_benchmark(bus_steps: int = 5000, highway_steps: int = 200, seed:
     """Steps per second of ``BusTraffic-v0`` (default config) and ``highway-fast-v0``."""
     import highway_env  # noqa: F401  (registers highway-fast-v0)
 
-    import bus_env  # noqa: F401  (registers BusTraffic-v0)
+    import lexbus  # noqa: F401  (registers BusTraffic-v0)
 
     bus = timed_steps("BusTraffic-v0", bus_steps, seed, repeats)
     ref = timed_steps("highway-fast-v0", highway_steps, seed, repeats)

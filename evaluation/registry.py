@@ -1,7 +1,7 @@
 """The benchmark's controllers by name (DESIGN.md §3 "Benchmark output").
 
 Each :class:`ControllerSpec` builds, for a fresh env of a suite, the env the episode runs in
-(possibly wrapped in :class:`controllers.MPCShield`) and the policy that drives it (anything
+(possibly wrapped in :class:`lexbus.controllers.MPCShield`) and the policy that drives it (anything
 with stable-baselines3's ``predict``). A controller whose parts are missing (a pretrained agent
 not shipped, an optional module absent) raises :class:`ControllerUnavailable` with the reason;
 the benchmark skips it and says so.
@@ -40,7 +40,7 @@ class ControllerSpec:
 
 def _lexmpc(policy: str, speed_levels: str = "boundary") -> Callable[[Any], tuple[Any, Any]]:
     def build(env: Any) -> tuple[Any, Any]:
-        from controllers.mpc import LexMPC
+        from lexbus.controllers.mpc import LexMPC
 
         return env, LexMPC(policy, env=env, speed_levels=speed_levels)
 
@@ -48,39 +48,39 @@ def _lexmpc(policy: str, speed_levels: str = "boundary") -> Callable[[Any], tupl
 
 
 def _weighted(env: Any) -> tuple[Any, Any]:
-    from controllers.weighted import WeightedMPC
+    from lexbus.controllers.weighted import WeightedMPC
 
     return env, WeightedMPC(env=env)
 
 
 def _defensive(env: Any) -> tuple[Any, Any]:
-    from controllers.defensive import DefensiveMPC
+    from lexbus.controllers.defensive import DefensiveMPC
 
     return env, DefensiveMPC(env=env)
 
 
 def _idm(env: Any) -> tuple[Any, Any]:
-    from controllers.baselines import IDMPolicy
+    from lexbus.controllers.baselines import IDMPolicy
 
     return env, IDMPolicy(env)
 
 
 def _ttc(env: Any) -> tuple[Any, Any]:
-    from controllers.baselines import TTCBrakePolicy
+    from lexbus.controllers.baselines import TTCBrakePolicy
 
     return env, TTCBrakePolicy(env)
 
 
 def _random_shield(env: Any) -> tuple[Any, Any]:
-    from controllers.baselines import RandomPolicy
-    from controllers.shield import MPCShield
+    from lexbus.controllers.baselines import RandomPolicy
+    from lexbus.controllers.shield import MPCShield
 
     return MPCShield(env), RandomPolicy()
 
 
 def _strict_with(compensation: str | None) -> Callable[[Any], tuple[Any, Any]]:
     def build(env: Any) -> tuple[Any, Any]:
-        from controllers.mpc import LexMPC
+        from lexbus.controllers.mpc import LexMPC
 
         return env, LexMPC("strict", env=env, compensation=compensation)
 
@@ -95,7 +95,7 @@ def _pretrained(name: str) -> Callable[[Any], tuple[Any, Any]]:
     """A shipped agent (``training.load_pretrained``) in the shield it was trained with."""
     def build(env: Any) -> tuple[Any, Any]:
         try:
-            from training import load_pretrained
+            from lexbus.training import load_pretrained
         except ImportError as err:
             raise ControllerUnavailable(f"training.load_pretrained is missing: {err}") from err
         try:

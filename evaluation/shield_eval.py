@@ -1,13 +1,13 @@
 """Benchmarks of issue 4: the shield around a random policy, and defensive driving.
 
-    python -m evaluation.shield_eval shield --episodes 300
-    python -m evaluation.shield_eval defensive --episodes 100
+    python -m lexbus.evaluation.shield_eval shield --episodes 300
+    python -m lexbus.evaluation.shield_eval defensive --episodes 100
 
-``shield`` runs :func:`controllers.shield.random_policy_benchmark` with and without the shield
-(collision rates, collisions the strict LexMPC could have avoided at spawn, a_max excess).
+``shield`` runs :func:`lexbus.controllers.shield.random_policy_benchmark` with and without the
+shield (collision rates, collisions the strict LexMPC could have avoided at spawn, a_max excess).
 ``defensive`` runs :func:`defensive_benchmark`: random episodes with pedestrians who do step in
-(Sec. VII), :class:`controllers.defensive.DefensiveMPC` against the plain ``LexMPC("strict")``:
-pedestrian collisions and the time lost.
+(Sec. VII), :class:`lexbus.controllers.defensive.DefensiveMPC` against the plain
+``LexMPC("strict")``: pedestrian collisions and the time lost.
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from controllers.defensive import DefensiveMPC
-from controllers.mpc import LexMPC
-from controllers.shield import MODES, SAFETY_OPTIONS, random_policy_benchmark
+from lexbus.controllers.defensive import DefensiveMPC
+from lexbus.controllers.mpc import LexMPC
+from lexbus.controllers.shield import MODES, SAFETY_OPTIONS, random_policy_benchmark
 
 #: Random pedestrian episodes: only pedestrians, all of whom step in when the bus comes close.
 PEDESTRIAN_CONFIG: dict[str, Any] = {
@@ -78,11 +78,11 @@ def defensive_benchmark(episodes: int = 50, seed: int = 0,
                         env_config: Mapping[str, Any] | None = None
                         ) -> tuple[DefensiveResult, DefensiveResult]:
     """DefensiveMPC and LexMPC("strict") over the same random pedestrian episodes (seeds)."""
-    import bus_env  # noqa: F401
+    import lexbus  # noqa: F401
 
     out = []
     for name in ("defensive-mpc", "lexmpc-strict"):
-        env = gym.make("bus_env:BusDecel-v0", config=dict(env_config or PEDESTRIAN_CONFIG))
+        env = gym.make("lexbus:BusDecel-v0", config=dict(env_config or PEDESTRIAN_CONFIG))
         ctrl: Any = DefensiveMPC(env=env) if name == "defensive-mpc" else LexMPC("strict",
                                                                                 env=env)
         res = DefensiveResult(name, episodes, 0, 0, 0, 0, 0.0)
@@ -109,7 +109,7 @@ def defensive_benchmark(episodes: int = 50, seed: int = 0,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m evaluation.shield_eval",
+    parser = argparse.ArgumentParser(prog="python -m lexbus.evaluation.shield_eval",
                                      description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("shield", help="random policy with and without MPCShield")

@@ -7,7 +7,7 @@ seeds only; the benchmark evaluates on test seeds. The default ranges are train
 [0, 1,000,000), validation [1,000,000, 1,100,000) and test [2,000,000, 2,100,000), the same for
 every suite (their env configs differ, so equal seeds still give different episodes).
 
-    >>> from evaluation.suites import load_suites
+    >>> from lexbus.evaluation.suites import load_suites
     >>> suite = load_suites()["sudden-obstacle"]
     >>> suite.episode(0, "test")
     Episode(suite='sudden-obstacle', index=0, seed=2000000, scenario=None)
@@ -101,7 +101,7 @@ class Suite:
         config entries of ``overrides`` replacing the suite's."""
         import gymnasium as gym
 
-        import bus_env  # noqa: F401  (registers the envs)
+        import lexbus  # noqa: F401  (registers the envs)
 
         config = copy.deepcopy(dict(self.config))
         config.update(copy.deepcopy(dict(overrides or {})))
@@ -116,7 +116,7 @@ class Suite:
         """Whether its env is registered (BusTraffic-v0 arrives with its issue)."""
         import gymnasium as gym
 
-        import bus_env  # noqa: F401
+        import lexbus  # noqa: F401
 
         return self.env_id in gym.registry
 
@@ -161,7 +161,7 @@ def parse_suites(document: Mapping[str, Any]) -> dict[str, Suite]:
 
 def load_suites(path: str | Path | None = None) -> dict[str, Suite]:
     """The built-in suites, or those of the YAML file ``path`` added to (and overriding) them."""
-    text = resources.files("evaluation").joinpath(DEFAULT_SUITE_FILE).read_text()
+    text = resources.files("lexbus.evaluation").joinpath(DEFAULT_SUITE_FILE).read_text()
     suites = parse_suites(yaml.safe_load(text))
     if path is not None:
         with open(path) as fh:

@@ -1,4 +1,4 @@
-"""Record one episode to MP4: ``python -m evaluation.video`` (``lexbus video``).
+"""Record one episode to MP4: ``python -m lexbus.evaluation.video`` (``lexbus video``).
 
 The env renders offscreen (``render_mode="rgb_array"``, ``SDL_VIDEODRIVER=dummy`` unless set):
 both through highway-env's ``EnvViewer`` (``BusDecel-v0``: its pygame renderer with
@@ -29,7 +29,7 @@ ENVS = ("BusTraffic-v0", "BusDecel-v0")
 def _policy(name: str, env: Any, seed: int) -> Any:
     """``predict(obs) -> (action, state)`` for a controller name."""
     if name.startswith("lexmpc-"):
-        from controllers.mpc import LexMPC
+        from lexbus.controllers.mpc import LexMPC
 
         return LexMPC(name[len("lexmpc-"):].replace("-", "_"), env=env)
     space = env.action_space
@@ -62,7 +62,7 @@ def record_episode(env_id: str = "BusTraffic-v0", out: str | os.PathLike = "vide
     import gymnasium as gym
     from gymnasium.wrappers import RecordVideo
 
-    import bus_env  # noqa: F401  (registers the envs)
+    import lexbus  # noqa: F401  (registers the envs)
 
     prefix = name or env_id.replace("-v0", "").lower()
     env = gym.make(env_id, config=config or {}, render_mode="rgb_array")
@@ -93,7 +93,7 @@ def record_episode(env_id: str = "BusTraffic-v0", out: str | os.PathLike = "vide
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m evaluation.video",
+    parser = argparse.ArgumentParser(prog="python -m lexbus.evaluation.video",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", default="BusTraffic-v0", choices=ENVS)
     parser.add_argument("--controller", default="lexmpc-strict", choices=CONTROLLERS)

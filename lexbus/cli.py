@@ -1,7 +1,7 @@
 """The ``lexbus`` console script: one entry point whose subcommands wrap the project's CLIs.
 
 Each subcommand forwards its arguments to a module's ``main(argv)``, so
-``lexbus perf env`` is exactly ``python -m evaluation.perf env``.
+``lexbus perf env`` is exactly ``python -m lexbus.evaluation.perf env``.
 """
 
 from __future__ import annotations
@@ -13,13 +13,16 @@ from collections.abc import Sequence
 
 #: subcommand -> (module with a ``main(argv)`` function, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("evaluation.demo", "run one episode with the lexicographic MPC and print its metrics"),
-    "perf": ("evaluation.perf", "performance benchmarks (env, mpc, ...)"),
-    "figures": ("evaluation.figures", "write every figure (the paper's and a quick benchmark's)"),
-    "video": ("evaluation.video", "record an episode (BusTraffic-v0, BusDecel-v0) to MP4"),
-    "train": ("training.train", "train a PPO / SAC / TD3 agent, with or without the shield"),
-    "identify": ("evaluation.identify", "actuator delay and offset from logs, eq. (12), Fig. 7"),
-    "bench": ("evaluation.benchmark", "benchmark controllers x scenario suites (table, CSV, "
+    "demo": ("lexbus.evaluation.demo",
+             "run one episode with the lexicographic MPC and print its metrics"),
+    "perf": ("lexbus.evaluation.perf", "performance benchmarks (env, mpc, ...)"),
+    "figures": ("lexbus.evaluation.figures",
+                "write every figure (the paper's and a quick benchmark's)"),
+    "video": ("lexbus.evaluation.video", "record an episode (BusTraffic-v0, BusDecel-v0) to MP4"),
+    "train": ("lexbus.training.train", "train a PPO / SAC / TD3 agent, with or without the shield"),
+    "identify": ("lexbus.evaluation.identify",
+                 "actuator delay and offset from logs, eq. (12), Fig. 7"),
+    "bench": ("lexbus.evaluation.benchmark", "benchmark controllers x scenario suites (table, CSV, "
               "JSON, figures)"),
 }
 

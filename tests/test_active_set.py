@@ -13,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from controllers.active_set import solve_active_set
+from lexbus.controllers.active_set import solve_active_set
 
 INF = np.inf
 SEEDS = st.integers(min_value=0, max_value=2**32 - 1)
@@ -266,7 +266,8 @@ def clarabel_qp(H, g, C, lower, upper) -> tuple[np.ndarray, float]:
         try:
             prob.solve(solver=cp.CLARABEL, tol_gap_abs=tol, tol_gap_rel=tol, tol_feas=tol,
                        max_iter=400)
-            break
+            if prob.status == cp.OPTIMAL:
+                break
         except cp.error.SolverError:
             continue
     assert prob.status == cp.OPTIMAL, prob.status

@@ -1,9 +1,9 @@
 """The compiled kernels' building blocks: the factorisation updates and the PSD solve.
 
-The kernels themselves are checked through :mod:`controllers.active_set` (tests/test_active_set.py,
-tests/test_rank_one.py); here the pieces whose failure would only show as a wrong working set
-much later: the Householder append and Givens delete must keep A_W^T = Q [R; 0] with Q
-orthogonal through any sequence of changes, and the pivoted-Cholesky solve must return a
+The kernels themselves are checked through :mod:`lexbus.controllers.active_set`
+(tests/test_active_set.py, tests/test_rank_one.py); here the pieces whose failure would only show
+as a wrong working set much later: the Householder append and Givens delete must keep A_W^T = Q [R;
+0] with Q orthogonal through any sequence of changes, and the pivoted-Cholesky solve must return a
 least-squares minimiser of a rank-deficient PSD system.
 """
 
@@ -13,7 +13,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controllers.active_set_kernels import _psd_solve, _qr_append, _qr_delete
+from lexbus.controllers.active_set_kernels import _psd_solve, _qr_append, _qr_delete
 
 
 @settings(max_examples=60, deadline=None)

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from controllers.baselines import (
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.controllers.baselines import (
     IDMParameters,
     IDMPolicy,
     RandomPolicy,
@@ -21,7 +21,7 @@ QUIET = {"passengers": None}
 
 
 def _env(**config):
-    return gym.make("bus_env:BusDecel-v0", config={**QUIET, **config})
+    return gym.make("lexbus:BusDecel-v0", config={**QUIET, **config})
 
 
 def _drive(env, policy, scenario: str | None = None, seed: int = 0):

@@ -6,9 +6,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import bus_env  # noqa: F401
-from bus_env.params import BusParams
-from controllers.mpc import LexMPC
+import lexbus  # noqa: F401
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.mpc import LexMPC
 
 P = BusParams()
 
@@ -72,7 +72,7 @@ def test_bus_at_rest_at_a_bus_stop_completes_its_dwell() -> None:
     """Round-off jerk (~1e-10 m/s^3) of a standing plan is sent as 0: the bus stays at rest and
     the dwell completes (seed 1_000_001: a bus stop at 373 m; before, the bus crept at 1e-11 m/s
     and never served it)."""
-    env = gym.make("bus_env:BusDecel-v0", config={"passengers": None})
+    env = gym.make("lexbus:BusDecel-v0", config={"passengers": None})
     mpc = LexMPC("strict", env=env)
     obs, info = env.reset(seed=1_000_001)
     served = False

@@ -8,19 +8,19 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-import bus_env  # noqa: F401
-from bus_env.dynamics import ActuatorModel
-from controllers.compensation import (
+import lexbus  # noqa: F401
+from lexbus.bus_env.dynamics import ActuatorModel
+from lexbus.controllers.compensation import (
     ActuatorCompensation,
     ActuatorPredictor,
     resolve_compensation,
 )
-from controllers.defensive import DefensiveMPC
-from controllers.identification import identify
-from controllers.mpc import LexMPC
-from controllers.weighted import WeightedMPC
-from evaluation.compensation_eval import run_episode
-from evaluation.identify import simulate_log
+from lexbus.controllers.defensive import DefensiveMPC
+from lexbus.controllers.identification import identify
+from lexbus.controllers.mpc import LexMPC
+from lexbus.controllers.weighted import WeightedMPC
+from lexbus.evaluation.compensation_eval import run_episode
+from lexbus.evaluation.identify import simulate_log
 
 LINE = 35.0  # paper-fig3's red light
 

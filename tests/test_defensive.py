@@ -7,10 +7,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from bus_env.params import BusParams
-from bus_env.scenario import PAPER_FIG9_PEDESTRIAN_1_DISTANCE, PAPER_FIG9_PEDESTRIAN_2_DISTANCE
-from controllers.defensive import (
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.bus_env.params import BusParams
+from lexbus.bus_env.scenario import (
+    PAPER_FIG9_PEDESTRIAN_1_DISTANCE,
+    PAPER_FIG9_PEDESTRIAN_2_DISTANCE,
+)
+from lexbus.controllers.defensive import (
     DefensiveConfig,
     DefensiveMPC,
     PessimisticPlanner,
@@ -18,8 +21,8 @@ from controllers.defensive import (
     stopping_distance_at,
     stopping_motion,
 )
-from evaluation.figures_defensive import fig9_run
-from evaluation.shield_eval import PEDESTRIAN_CONFIG
+from lexbus.evaluation.figures_defensive import fig9_run
+from lexbus.evaluation.shield_eval import PEDESTRIAN_CONFIG
 
 P = BusParams()
 V_NOM = 11.11
@@ -124,7 +127,7 @@ def test_fig9_never_in_region_v(fig9) -> None:
 
 # ------------------------------------------------------------------ interface
 def test_predict_signature_batch_and_reset() -> None:
-    env = gym.make("bus_env:BusDecel-v0", config={"passengers": None})
+    env = gym.make("lexbus:BusDecel-v0", config={"passengers": None})
     ctrl = DefensiveMPC(env=env)
     obs, _ = env.reset(seed=0, options={"scenario": "paper-fig9"})
     a, state = ctrl.predict(obs)
@@ -144,7 +147,7 @@ def test_predict_signature_batch_and_reset() -> None:
 def test_pedestrians_who_step_in_are_not_hit(seed: int, goal: float) -> None:
     """Episodes where the plain LexMPC hits a pedestrian who steps in before ``goal`` m (seeds
     found so)."""
-    env = gym.make("bus_env:BusDecel-v0", config=PEDESTRIAN_CONFIG)
+    env = gym.make("lexbus:BusDecel-v0", config=PEDESTRIAN_CONFIG)
     ctrl = DefensiveMPC(env=env)
     obs, _ = env.reset(seed=seed)
     assert any(p.steps_in for p in env.unwrapped.scenario.pedestrians)
@@ -162,7 +165,7 @@ def test_pedestrian_hidden_behind_the_next_one_is_not_hit() -> None:
     """Seed 9: a second pedestrian, already walking while the first is passed, became "next"
     in region V when only the next pedestrian was observed (and was hit); with the second one
     observed (``pedestrian2_*``) the bus keeps an option for both."""
-    env = gym.make("bus_env:BusDecel-v0", config=PEDESTRIAN_CONFIG)
+    env = gym.make("lexbus:BusDecel-v0", config=PEDESTRIAN_CONFIG)
     ctrl = DefensiveMPC(env=env)
     obs, _ = env.reset(seed=9)
     view = env.unwrapped.observation_view

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from bus_env.dynamics import (
+from lexbus.bus_env.dynamics import (
     ActuatorModel,
     LongitudinalDynamics,
     PhysicalLimits,

@@ -14,11 +14,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from bus_env.env import BusDecelEnv, _excess
-from bus_env.observation import ObservationView
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.bus_env.env import BusDecelEnv, _excess
+from lexbus.bus_env.observation import ObservationView
 
-REFERENCE = Path("/work/shared/reference/paper_plans.json")
+REFERENCE = Path(__file__).resolve().parent / "data" / "paper_plans.json"
 
 REQUIRED_FIELDS = (
     "time", "speed", "accel", "desired_speed", "obstacle_present", "obstacle_distance",
@@ -50,7 +50,7 @@ def act(u: float) -> np.ndarray:
 
 # ------------------------------------------------------------------ API
 def test_registered_and_makeable_without_prior_import() -> None:
-    code = ("import gymnasium as gym; e = gym.make('bus_env:BusDecel-v0'); o, _ = e.reset(seed=0);"
+    code = ("import gymnasium as gym; e = gym.make('lexbus:BusDecel-v0'); o, _ = e.reset(seed=0);"
             "print(type(e.unwrapped).__name__, o.shape)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1], check=True)
@@ -262,7 +262,6 @@ def reference_jerks(case: str) -> list[float]:
     return [a[k + 1] - a[k] for k in range(len(a) - 1)]
 
 
-@pytest.mark.skipif(not REFERENCE.exists(), reason="reference plans not available")
 def test_fig2_profile_arrives_at_the_terminal_stop_comfortably() -> None:
     env = gym.make("BusDecel-v0")
     env.reset(seed=0, options={"scenario": "paper-fig2"})

@@ -9,11 +9,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from evaluation import benchmark
-from evaluation.metrics import EpisodeRecorder, aggregate, mean_ci
-from evaluation.registry import controller_names, get_controller
-from evaluation.suites import SPLITS, load_suites, parse_suites
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.evaluation import benchmark
+from lexbus.evaluation.metrics import EpisodeRecorder, aggregate, mean_ci
+from lexbus.evaluation.registry import controller_names, get_controller
+from lexbus.evaluation.suites import SPLITS, load_suites, parse_suites
 
 DESIGN_KEYS = ("controller", "suite", "episodes", "collision_rate", "avoidable_collision_rate",
                "impact_speed_mean", "comfort_excess_time", "safety_excess_time",
@@ -62,7 +62,7 @@ def test_user_suites_from_yaml_and_their_errors(tmp_path) -> None:
 
 # ------------------------------------------------------------------ metrics
 def _run(scenario: str, policy, config=None, avoidability: bool = True):
-    env = gym.make("bus_env:BusDecel-v0", config={"passengers": None, **(config or {})})
+    env = gym.make("lexbus:BusDecel-v0", config={"passengers": None, **(config or {})})
     base = env.unwrapped
     rec = EpisodeRecorder(base.observation_fields, base.params, base.config["dt"],
                           avoidability=avoidability)
@@ -80,9 +80,9 @@ def _run(scenario: str, policy, config=None, avoidability: bool = True):
 
 
 def test_metrics_sum_the_info_stream() -> None:
-    from controllers.mpc import LexMPC
+    from lexbus.controllers.mpc import LexMPC
 
-    env = gym.make("bus_env:BusDecel-v0", config={"passengers": None})
+    env = gym.make("lexbus:BusDecel-v0", config={"passengers": None})
     mpc = LexMPC("at_all_cost", env=env)
     m, infos = _run("paper-fig4", lambda o: mpc.predict(o)[0])
     assert m.collision == 0.0 and m.avoidable_collision == 0.0
@@ -115,7 +115,7 @@ def test_avoidability_respects_the_bus_jerk_limit() -> None:
     Reaching -3.7 m/s^2 by the grid point needs 16 m/s^3; the bus has 10, so the collision was
     not avoidable, and the recorder of that env must say so (without the env's limits its
     planner called it avoidable)."""
-    env = gym.make("bus_env:BusDecel-v0")
+    env = gym.make("lexbus:BusDecel-v0")
     base = env.unwrapped
     state = (23.8, 11.113898482304071, -0.46101519651710987, 11.11,
              {"obstacle": 18.361827850341797})
@@ -128,9 +128,9 @@ def test_avoidability_respects_the_bus_jerk_limit() -> None:
 
 
 def test_stop_error_at_a_red_light() -> None:
-    from controllers.mpc import LexMPC
+    from lexbus.controllers.mpc import LexMPC
 
-    env = gym.make("bus_env:BusDecel-v0", config={"passengers": None})
+    env = gym.make("lexbus:BusDecel-v0", config={"passengers": None})
     mpc = LexMPC("strict", env=env)
     m, _ = _run("paper-fig3", lambda o: mpc.predict(o)[0])
     assert 0.0 <= m.stop_error < 0.01                   # Fig. 3 stops right at the line
@@ -139,10 +139,10 @@ def test_stop_error_at_a_red_light() -> None:
 
 def test_region_v_time_counts_a_pedestrian_too_close_to_stop_for() -> None:
     # a pedestrian 15 m ahead who may step in within 1 s of a bus at 11.11 m/s: region V
-    from controllers.defensive import step_in_region
+    from lexbus.controllers.defensive import step_in_region
 
     assert step_in_region(1.0, 15.0, 11.11) == 5
-    env = gym.make("bus_env:BusDecel-v0", config={"passengers": None})
+    env = gym.make("lexbus:BusDecel-v0", config={"passengers": None})
     base = env.unwrapped
     rec = EpisodeRecorder(base.observation_fields, base.params, 0.1, avoidability=False)
     view = base.observation_view
@@ -274,7 +274,7 @@ def test_cli_writes_table_csv_json_and_figures(tmp_path, capsys) -> None:
 def test_mpc_perf_benchmark_pools_fresh_runs() -> None:
     # Tiny budget: two runs of 15 states per formulation; each run a fresh controller on its
     # own states, the median and p99 over all calls, one p99/median per run.
-    from evaluation.perf_mpc import random_states, run_mpc_benchmark
+    from lexbus.evaluation.perf_mpc import random_states, run_mpc_benchmark
 
     rows = run_mpc_benchmark(15, 0, seed=5, progress=False, repeats=2)
     assert [r["formulation"] for r in rows] == ["strict", "at_all_cost", "weighted"]

@@ -11,19 +11,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import bus_env  # noqa: F401
-from bus_env.actuator_log import (
+import lexbus  # noqa: F401
+from lexbus import cli
+from lexbus.bus_env.actuator_log import (
     ActuatorLog,
     ActuatorLogger,
     read_actuator_log,
     rest_mask,
     write_actuator_log,
 )
-from controllers.identification import IdentificationSettings, identify, synthetic_log
-from controllers.mpc import LexMPC
-from evaluation import identify as identify_cli
-from evaluation.identify import simulate_log
-from lexbus import cli
+from lexbus.controllers.identification import IdentificationSettings, identify, synthetic_log
+from lexbus.controllers.mpc import LexMPC
+from lexbus.evaluation import identify as identify_cli
+from lexbus.evaluation.identify import simulate_log
 
 FAST = IdentificationSettings(bootstrap=0)
 

@@ -17,7 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, note, reject, settings
 from hypothesis import strategies as st
 
-from controllers.lexqp import Level, LexQP, LexSettings, LexSolution
+from lexbus.controllers.lexqp import Level, LexQP, LexSettings, LexSolution
 
 INF = np.inf
 SEEDS = st.integers(min_value=0, max_value=2**32 - 1)

@@ -11,9 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus_env.params import BusParams
-from controllers.motion import AffineMotion, interval_grid
-from controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.motion import AffineMotion, interval_grid
+from lexbus.controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
 
 P = BusParams()
 #: Reference plans of Figs. 2-6 solved independently of this project (copied from

@@ -4,7 +4,7 @@ import dataclasses
 
 import pytest
 
-from bus_env.params import BusParams
+from lexbus.bus_env.params import BusParams
 
 
 def test_defaults_are_the_papers_constants() -> None:

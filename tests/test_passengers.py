@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bus_env.params import BusParams
-from bus_env.passengers import PassengerConfig, PassengerPopulation, PassengerReport
+from lexbus.bus_env.params import BusParams
+from lexbus.bus_env.passengers import PassengerConfig, PassengerPopulation, PassengerReport
 
 Segment = tuple[float, float, float]
 

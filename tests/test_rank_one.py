@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from controllers.active_set import solve_active_set, solve_rank_one, solve_rank_one_chain
+from lexbus.controllers.active_set import solve_active_set, solve_rank_one, solve_rank_one_chain
 
 INF = np.inf
 BOX = 1e7  # |y| <= BOX in the LP oracle, so that HiGHS never answers "infeasible or unbounded"

@@ -11,9 +11,9 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-import bus_env  # noqa: E402,F401  (registers BusDecel-v0)
-from bus_env.params import BusParams  # noqa: E402
-from bus_env.render_highway import (  # noqa: E402
+import lexbus  # noqa: E402,F401  (registers BusDecel-v0)
+from lexbus.bus_env.params import BusParams  # noqa: E402
+from lexbus.bus_env.render_highway import (  # noqa: E402
     _Y_KERB,
     _Y_WAITING,
     BUS_COLOR,
@@ -23,7 +23,7 @@ from bus_env.render_highway import (  # noqa: E402
     STOP_COLOR,
     HighwayScene,
 )
-from bus_env.scenario import GREEN, RED, Obstacle, Pedestrian, World  # noqa: E402
+from lexbus.bus_env.scenario import GREEN, RED, Obstacle, Pedestrian, World  # noqa: E402
 
 W, H, BEHIND, AHEAD = 400, 160, 20.0, 80.0
 SCALE = W / (BEHIND + AHEAD)  # px/m
@@ -69,7 +69,7 @@ def test_rgb_array_has_the_configured_size_for_both_viewers(viewer: str) -> None
 
 
 def test_highway_env_is_the_default_viewer_and_bad_viewer_is_rejected() -> None:
-    from bus_env.render_highway import HighwayRenderer
+    from lexbus.bus_env.render_highway import HighwayRenderer
 
     env = make()
     env.reset(seed=0)

@@ -8,9 +8,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import bus_env  # noqa: F401
-from bus_env import scenario as sc
-from bus_env.scenario import (
+import lexbus  # noqa: F401
+from lexbus.bus_env import scenario as sc
+from lexbus.bus_env.scenario import (
     SCENARIO_NAMES,
     BusStop,
     Obstacle,

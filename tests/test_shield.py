@@ -9,9 +9,9 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from bus_env.params import BusParams
-from controllers.shield import (
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.shield import (
     BENCH_CONFIG,
     MPCShield,
     ShieldConfig,
@@ -24,7 +24,7 @@ QUIET = {"passengers": None}
 
 
 def _make(config: dict | None = None, **kw) -> MPCShield:
-    return MPCShield(gym.make("bus_env:BusDecel-v0", config={**QUIET, **(config or {})}), **kw)
+    return MPCShield(gym.make("lexbus:BusDecel-v0", config={**QUIET, **(config or {})}), **kw)
 
 
 # ------------------------------------------------------------------ configuration
@@ -41,13 +41,13 @@ def test_bad_config_is_a_value_error_naming_the_key(kwargs: dict, key: str) -> N
     with pytest.raises(ValueError, match=key):
         _make(**kwargs)
     with pytest.raises(ValueError, match=key):
-        MPCShield(gym.make("bus_env:BusDecel-v0", config=QUIET), config=kwargs)
+        MPCShield(gym.make("lexbus:BusDecel-v0", config=QUIET), config=kwargs)
 
 
 def test_config_dataclass_and_overrides() -> None:
     env = _make(safety="last_resort", comfort=True)
     assert env.config == ShieldConfig(safety="last_resort", comfort=True)
-    env2 = MPCShield(gym.make("bus_env:BusDecel-v0", config=QUIET), mode="override",
+    env2 = MPCShield(gym.make("lexbus:BusDecel-v0", config=QUIET), mode="override",
                      config=ShieldConfig(intervention_penalty=0.5))
     assert env2.config.mode == "override" and env2.config.intervention_penalty == 0.5
 
@@ -98,7 +98,7 @@ def test_certificate_and_projection_agree_with_a_cold_lexqp() -> None:
 def test_first_certified_is_the_first_column_meeting_every_row(seed: int, m: int, n: int,
                                                                J: int, slack: float) -> None:
     """The compiled certificate scan picks the column the full product would pick."""
-    from controllers.shield_kernels import first_certified
+    from lexbus.controllers.shield_kernels import first_certified
 
     rng = np.random.default_rng(seed)
     G, cands = rng.normal(size=(m, n)), rng.normal(size=(n, J))
@@ -112,7 +112,7 @@ def test_first_certified_is_the_first_column_meeting_every_row(seed: int, m: int
 
 def test_info_reward_penalty_and_executed_action() -> None:
     env = _make(BENCH_CONFIG, intervention_penalty=2.0)
-    base = gym.make("bus_env:BusDecel-v0", config={**QUIET, **BENCH_CONFIG})
+    base = gym.make("lexbus:BusDecel-v0", config={**QUIET, **BENCH_CONFIG})
     env.reset(seed=5)
     base.reset(seed=5)
     rng = np.random.default_rng(5)
@@ -193,7 +193,7 @@ def test_sb3_vector_envs(vec: str) -> None:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     def make() -> MPCShield:
-        return MPCShield(gym.make("bus_env:BusDecel-v0", config={"passengers": None}))
+        return MPCShield(gym.make("lexbus:BusDecel-v0", config={"passengers": None}))
 
     cls = DummyVecEnv if vec == "dummy" else SubprocVecEnv
     venv = cls([make, make])
@@ -210,7 +210,7 @@ def test_sb3_vector_envs(vec: str) -> None:
 
 
 def test_perf_function_runs() -> None:
-    from evaluation.perf import shielded_steps_per_second
+    from lexbus.evaluation.perf import shielded_steps_per_second
 
     r = shielded_steps_per_second(300, repeats=1)
     assert r["steps_per_s"] > 0.0 and 0.0 <= r["intervention_rate"] <= 1.0

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from controllers.mpc import LexMPC
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.controllers.mpc import LexMPC
 
 CRUISE = {"initial_speed_ratio": [0.8, 0.8], "obstacles": {"rate": 0.0},
           "lead_vehicles": {"probability": 0.0}, "lights": {"per_km": 0.0},
@@ -20,7 +20,7 @@ CRUISE = {"initial_speed_ratio": [0.8, 0.8], "obstacles": {"rate": 0.0},
 
 
 def _cruise(speed_levels: str) -> np.ndarray:
-    env = gym.make("bus_env:BusDecel-v0", config=CRUISE)
+    env = gym.make("lexbus:BusDecel-v0", config=CRUISE)
     mpc = LexMPC("strict", env=env, speed_levels=speed_levels)
     obs, info = env.reset(seed=0)
     rows = []

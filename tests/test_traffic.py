@@ -15,13 +15,13 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 from hypothesis import assume, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-import bus_env  # noqa: E402, F401  (registers the envs)
-from bus_env.observation import OBSERVATION_FIELDS  # noqa: E402
-from bus_env.params import BusParams  # noqa: E402
-from bus_env.traffic import BusTrafficEnv  # noqa: E402
-from bus_env.traffic_road import RouteFrame, parse_road  # noqa: E402
-from controllers.curvature import CurvePreview, planned_lateral_accel  # noqa: E402
-from controllers.mpc import LexMPC  # noqa: E402
+import lexbus  # noqa: E402, F401  (registers the envs)
+from lexbus.bus_env.observation import OBSERVATION_FIELDS  # noqa: E402
+from lexbus.bus_env.params import BusParams  # noqa: E402
+from lexbus.bus_env.traffic import BusTrafficEnv  # noqa: E402
+from lexbus.bus_env.traffic_road import RouteFrame, parse_road  # noqa: E402
+from lexbus.controllers.curvature import CurvePreview, planned_lateral_accel  # noqa: E402
+from lexbus.controllers.mpc import LexMPC  # noqa: E402
 
 BUSDECEL_INFO = (
     "cost", "collision", "collision_kind", "impact_speed", "time", "position", "speed", "accel",
@@ -250,7 +250,7 @@ def _floor(times: np.ndarray, v0: float, a0: float, p: BusParams) -> np.ndarray:
 
 
 def test_weighted_mpc_drives_bustraffic_with_advisory_speed() -> None:
-    from controllers.weighted import WeightedMPC
+    from lexbus.controllers.weighted import WeightedMPC
 
     env = gym.make("BusTraffic-v0", config={"road": CURVE_ROAD})
     mpc = WeightedMPC(env=env)
@@ -307,7 +307,7 @@ def test_reset_options_validated_and_substeps_exact() -> None:
     for _ in range(10):
         obs, *_ , info = env.step(np.array([0.5], dtype=np.float32))
     # two exact 0.05 s substeps per 0.1 s step: same motion as BusDecel-v0's dynamics
-    from bus_env.dynamics import LongitudinalDynamics
+    from lexbus.bus_env.dynamics import LongitudinalDynamics
 
     ref = LongitudinalDynamics(env.limits, env.actuator, 0.1)
     ref.reset(0.0, 11.11)
@@ -320,7 +320,7 @@ def test_reset_options_validated_and_substeps_exact() -> None:
 # ------------------------------------------------------------------ video and benchmark
 def test_video_of_an_episode(tmp_path) -> None:
     pytest.importorskip("moviepy")
-    from evaluation.video import record_episode
+    from lexbus.evaluation.video import record_episode
 
     result = record_episode("BusTraffic-v0", tmp_path / "videos", "zero", seed=0, scenario="curve",
                             time_limit=1.0, config={"screen_width": 160, "screen_height": 96})
@@ -329,7 +329,7 @@ def test_video_of_an_episode(tmp_path) -> None:
 
 
 def test_traffic_benchmark_times_both_kinds_of_action_space() -> None:
-    from evaluation.perf_traffic import timed_steps
+    from lexbus.evaluation.perf_traffic import timed_steps
 
     r = timed_steps("BusTraffic-v0", 20, repeats=1)
     assert r["steps_per_s"] > 0.0 and r["step_s"] == pytest.approx(0.1)
@@ -372,7 +372,7 @@ def test_traffic_car_float_laws_equal_highway_env(seed: int, dspeed: float, dhea
     from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.controller import ControlledVehicle
 
-    from bus_env.traffic_vehicles import TrafficCar
+    from lexbus.bus_env.traffic_vehicles import TrafficCar
 
     env = gym.make("BusTraffic-v0").unwrapped
     env.reset(seed=seed)
@@ -401,7 +401,7 @@ def test_traffic_episode_equals_highway_env_laws(monkeypatch) -> None:
     from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.controller import ControlledVehicle
 
-    from bus_env.traffic_vehicles import BusVehicle, TrafficCar
+    from lexbus.bus_env.traffic_vehicles import BusVehicle, TrafficCar
 
     def episode() -> tuple[list[dict], list[np.ndarray]]:
         infos, cars = [], []

@@ -16,13 +16,13 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from controllers.shield import MPCShield
-from training import PRETRAINED, load_agent, load_pretrained
-from training.agents import ShieldSAC, algo_class
-from training.features import FEATURE_NAMES, FeatureConfig, FeatureMap
-from training.imitation import ImitationConfig, NumpyMLP, fit, train_imitation
-from training.seeds import (
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.controllers.shield import MPCShield
+from lexbus.training import PRETRAINED, load_agent, load_pretrained
+from lexbus.training.agents import ShieldSAC, algo_class
+from lexbus.training.features import FEATURE_NAMES, FeatureConfig, FeatureMap
+from lexbus.training.imitation import ImitationConfig, NumpyMLP, fit, train_imitation
+from lexbus.training.seeds import (
     TRAIN_SEED_LIMIT,
     FixedSeeds,
     TrainSeeds,
@@ -30,7 +30,7 @@ from training.seeds import (
     test_seeds,
     validation_seeds,
 )
-from training.train import load_config, main, train
+from lexbus.training.train import load_config, main, train
 
 #: Tiny worlds so that every smoke run takes about a second.
 TINY_ENV = {"route_length": 60.0, "time_limit": 8.0, "passengers": None,
@@ -79,14 +79,14 @@ def test_seed_sets_are_disjoint_ranges() -> None:
 
 
 def test_training_resets_use_training_seeds_and_refuse_reserved_ones() -> None:
-    env = TrainSeeds(gym.make("bus_env:BusDecel-v0", config=TINY_ENV))
+    env = TrainSeeds(gym.make("lexbus:BusDecel-v0", config=TINY_ENV))
     seen = []
     env.reset(seed=3)
     for _ in range(5):
         seen.append(env.unwrapped.np_random_seed)
         env.reset()
     assert all(is_training_seed(s) for s in seen) and len(set(seen)) == 5
-    env2 = TrainSeeds(gym.make("bus_env:BusDecel-v0", config=TINY_ENV))
+    env2 = TrainSeeds(gym.make("lexbus:BusDecel-v0", config=TINY_ENV))
     env2.reset(seed=3)
     assert env2.unwrapped.np_random_seed == seen[0]  # reproducible from the first seed
     with pytest.raises(ValueError, match="reserved"):
@@ -94,7 +94,7 @@ def test_training_resets_use_training_seeds_and_refuse_reserved_ones() -> None:
 
 
 def test_fixed_seeds_rewind_replays_the_same_episodes() -> None:
-    env = FixedSeeds(gym.make("bus_env:BusDecel-v0", config=TINY_ENV), [1_000_000, 1_000_001])
+    env = FixedSeeds(gym.make("lexbus:BusDecel-v0", config=TINY_ENV), [1_000_000, 1_000_001])
     first = [env.reset()[0] for _ in range(3)]
     env.rewind()
     again = env.reset()[0]
@@ -104,7 +104,7 @@ def test_fixed_seeds_rewind_replays_the_same_episodes() -> None:
 
 
 # ------------------------------------------------------------------ features
-_ENV = gym.make("bus_env:BusDecel-v0")
+_ENV = gym.make("lexbus:BusDecel-v0")
 _FMAP = FeatureMap(FeatureConfig.from_env(_ENV))
 _LOW, _HIGH = _ENV.observation_space.low, _ENV.observation_space.high
 
@@ -155,9 +155,9 @@ def test_packaged_configs_have_the_zoo_shape() -> None:
     for algo in ("ppo", "sac", "td3"):
         cfg = load_config(algo)
         assert cfg["n_timesteps"] > 0 and cfg["policy"] == "MlpPolicy"
-        assert cfg["env_wrapper"] == ["training.features.BusFeatures"]
+        assert cfg["env_wrapper"] == ["lexbus.training.features.BusFeatures"]
         assert "net_arch" in cfg["policy_kwargs"]
-        gym.make("bus_env:BusDecel-v0", config=cfg["env_config"])  # a valid env config
+        gym.make("lexbus:BusDecel-v0", config=cfg["env_config"])  # a valid env config
 
 
 # ------------------------------------------------------------------ training smoke runs
@@ -179,7 +179,7 @@ def test_training_smoke(tmp_path: Path, algo: str, shield: str) -> None:
     assert any((run / "checkpoints").glob("model_*_steps.zip"))
     agent = load_agent(run)
     assert agent.shield_mode == (None if shield == "none" else shield)
-    env = agent.wrap(gym.make("bus_env:BusDecel-v0", config=TINY_ENV))
+    env = agent.wrap(gym.make("lexbus:BusDecel-v0", config=TINY_ENV))
     assert isinstance(env, MPCShield) == (shield != "none")
     obs, _ = env.reset(seed=validation_seeds(1)[0])
     action, _ = agent.predict(obs)
@@ -193,7 +193,7 @@ def test_training_smoke(tmp_path: Path, algo: str, shield: str) -> None:
 
 
 def test_executed_action_replaces_the_policy_action_in_the_replay_buffer() -> None:
-    env = MPCShield(gym.make("bus_env:BusDecel-v0", config=TINY_ENV), mode="project")
+    env = MPCShield(gym.make("lexbus:BusDecel-v0", config=TINY_ENV), mode="project")
     model = ShieldSAC("MlpPolicy", env, learning_starts=1000, buffer_size=100,
                       policy_kwargs={"net_arch": [8]}, device="cpu")
     model._last_obs = np.zeros((1,) + env.observation_space.shape, dtype=np.float32)
@@ -214,7 +214,7 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path: Path) -> None:
     run = train("sac", cfg, seed=2, timesteps=64, run_dir=tmp_path / "run", progress=False)
     a, b = load_agent(run), load_agent(run / "agent.json")
     assert a.spec["normalize"] is not None
-    env = gym.make("bus_env:BusDecel-v0", config=TINY_ENV)
+    env = gym.make("lexbus:BusDecel-v0", config=TINY_ENV)
     obs, _ = env.reset(seed=1_000_003)
     batch = [obs]
     for _ in range(20):
@@ -230,10 +230,10 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path: Path) -> None:
     # against the SB3 model on VecNormalize's own normalisation
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    from training.features import BusFeatures
+    from lexbus.training.features import BusFeatures
 
     vn = VecNormalize.load(str(run / "vecnormalize.pkl"), DummyVecEnv(
-        [lambda: BusFeatures(gym.make("bus_env:BusDecel-v0", config=TINY_ENV))]))
+        [lambda: BusFeatures(gym.make("lexbus:BusDecel-v0", config=TINY_ENV))]))
     feats = vn.normalize_obs(_FMAP(batch))
     ref, _ = a.policy.model.predict(feats, deterministic=True)
     np.testing.assert_allclose(act_a, np.clip(ref, -1, 1), atol=1e-5)
@@ -314,7 +314,7 @@ def test_imitation_pipeline_end_to_end(tmp_path: Path) -> None:
 @pytest.mark.parametrize("name", sorted(PRETRAINED))
 def test_pretrained_agents_load_and_act(name: str) -> None:
     agent = load_pretrained(name)
-    env = agent.wrap(gym.make("bus_env:BusDecel-v0"))
+    env = agent.wrap(gym.make("lexbus:BusDecel-v0"))
     assert (agent.shield_mode is not None) == name.endswith("shield")
     obs, _ = env.reset(seed=validation_seeds(2)[1])
     space = env.action_space

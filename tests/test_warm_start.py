@@ -14,12 +14,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import controllers.mpc as mpc_module
-from bus_env.params import BusParams
-from controllers.lexqp import Level, LexQP, LexSettings
-from controllers.motion import AffineMotion, interval_grid
-from controllers.mpc import LexMPC
-from controllers.warm_start import stop_profile, stop_profiles
+import lexbus.controllers.mpc as mpc_module
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.lexqp import Level, LexQP, LexSettings
+from lexbus.controllers.motion import AffineMotion, interval_grid
+from lexbus.controllers.mpc import LexMPC
+from lexbus.controllers.warm_start import stop_profile, stop_profiles
 
 P = BusParams()
 RANDOM = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])

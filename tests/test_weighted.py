@@ -11,19 +11,17 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from weighted_cases import rescaled_clarabel
 
-from bus_env.params import BusParams
-from controllers import LexMPC, Plan, WeightedMPC
-from controllers.motion import AffineMotion, interval_grid
-from controllers.weighted import WeightedSettings
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers import LexMPC, Plan, WeightedMPC
+from lexbus.controllers.motion import AffineMotion, interval_grid
+from lexbus.controllers.weighted import WeightedSettings
 
-REFERENCE = Path("/work/shared/reference/paper_plans.json")
+REFERENCE = Path(__file__).resolve().parent / "data" / "paper_plans.json"
 P = BusParams()
 TOL = 1e-5  # hard constraints (m/s, m/s^2)
 
 
 def reference_case(case_id: str) -> dict:
-    if not REFERENCE.exists():
-        pytest.skip("reference plans not available")
     cases = json.loads(REFERENCE.read_text())["cases"]
     return next(c for c in cases if c["id"] == case_id)
 
@@ -200,7 +198,7 @@ def test_rescaled_penalty_keeps_minimiser() -> None:
 def test_closed_loop_predict() -> None:
     import gymnasium as gym
 
-    import bus_env  # noqa: F401
+    import lexbus  # noqa: F401
 
     env = gym.make("BusDecel-v0")
     mpc = WeightedMPC(env=env)

@@ -15,9 +15,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from weighted_cases import kkt_at_theta, rescaled_clarabel, weighted_states
 
-from controllers import WeightedMPC
-from controllers.weighted import WeightedSettings
-from controllers.weighted_polish import (
+from lexbus.controllers import WeightedMPC
+from lexbus.controllers.weighted import WeightedSettings
+from lexbus.controllers.weighted_polish import (
     WALK_DEPENDENT,
     WALK_INFEASIBLE,
     WALK_OK,

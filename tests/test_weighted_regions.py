@@ -15,9 +15,9 @@ from hypothesis import strategies as st
 from proxsuite import proxqp
 from weighted_cases import kkt_at_theta, weighted_states
 
-from bus_env.params import BusParams
-from controllers import WeightedMPC
-from controllers.weighted import WeightedSettings, _Regions
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers import WeightedMPC
+from lexbus.controllers.weighted import WeightedSettings, _Regions
 
 P = BusParams()
 ENV_BOUNDS = ((-6.5, 1.5), 10.0)  # accel bounds (m/s^2) and jerk bound (m/s^3) of the env

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evaluation.perf_mpc import random_states
+from lexbus.evaluation.perf_mpc import random_states
 
 
 def weighted_states(n: int, seed: int) -> list[tuple[tuple, dict]]:

@@ -1,17 +1,19 @@
 """Learning agents for ``BusDecel-v0``: stable-baselines3 (PPO, SAC, TD3, with or without the
 shield) and a small net imitating the strict LexMPC.
 
-- ``python -m training.train`` (``lexbus train``) trains an SB3 agent (:mod:`training.train`);
-- ``python -m training.imitation`` trains the imitation net (:mod:`training.imitation`);
-- ``python -m training.evaluate`` compares an agent with ``LexMPC("strict")`` on the
-  validation seeds (:mod:`training.evaluate`);
+- ``python -m lexbus.training.train`` (``lexbus train``) trains an SB3 agent
+  (:mod:`lexbus.training.train`);
+- ``python -m lexbus.training.imitation`` trains the imitation net
+  (:mod:`lexbus.training.imitation`);
+- ``python -m lexbus.training.evaluate`` compares an agent with ``LexMPC("strict")`` on the
+  validation seeds (:mod:`lexbus.training.evaluate`);
 - :func:`load_pretrained` loads the agents shipped under ``training/pretrained/``.
 
 How the benchmark uses a loaded agent (rows ``sac``, ``sac+shield``, ``ppo+shield``,
 ``imitation``, ``imitation+shield``)::
 
     agent = training.load_pretrained("sac-shield")
-    env = agent.wrap(gym.make("bus_env:BusDecel-v0"))   # MPCShield(env, mode=agent.shield_mode,
+    env = agent.wrap(gym.make("lexbus:BusDecel-v0"))   # MPCShield(env, mode=agent.shield_mode,
                                                          #   config=agent.shield_config) or env
     action, _ = agent.predict(obs)                       # == agent.policy.predict(obs)
 
@@ -47,10 +49,11 @@ class LoadedAgent:
 
     Attributes:
         name: pretrained name or the path it was loaded from.
-        policy: acts from raw ``BusDecel-v0`` observations (:class:`training.agents.AgentPolicy`).
-        shield_mode: None (drives the env directly) or an :class:`controllers.shield.MPCShield`
-            mode ("project", "override") to wrap the env in (:meth:`wrap`).
-        shield_config: more :class:`controllers.shield.ShieldConfig` fields for that wrapper.
+        policy: acts from raw ``BusDecel-v0`` observations
+        (:class:`lexbus.training.agents.AgentPolicy`). shield_mode: None (drives the env directly)
+            or an :class:`lexbus.controllers.shield.MPCShield` mode ("project", "override") to wrap
+            the env in (:meth:`wrap`).
+        shield_config: more :class:`lexbus.controllers.shield.ShieldConfig` fields for that wrapper.
         spec: the stored description (algo, feature config, normalisation, ...).
     """
 
@@ -80,30 +83,30 @@ class LoadedAgent:
             self.policy.feature_map = feature_map.for_fields(fields)
         if self.shield_mode is None:
             return env
-        from controllers.shield import MPCShield
+        from lexbus.controllers.shield import MPCShield
 
         return MPCShield(env, mode=self.shield_mode, config=dict(self.shield_config))
 
 
 def pretrained_dir() -> Path:
     """The folder of the shipped agents (package data)."""
-    return Path(str(resources.files("training") / "pretrained"))
+    return Path(str(resources.files("lexbus.training") / "pretrained"))
 
 
 def _from_spec(spec_path: Path, name: str, shield_mode: Any = "keep") -> LoadedAgent:
-    from training.agents import AgentPolicy
-    from training.features import FeatureConfig, FeatureMap
+    from lexbus.training.agents import AgentPolicy
+    from lexbus.training.features import FeatureConfig, FeatureMap
 
     spec = json.loads(spec_path.read_text())
     folder = spec_path.parent
     fmap = FeatureMap(FeatureConfig.from_dict(spec["feature_config"]))
     fast = None
     if spec["kind"] == "imitation":
-        from training.imitation import NumpyMLP
+        from lexbus.training.imitation import NumpyMLP
 
         model: Any = NumpyMLP.load(folder / spec["model"])
     elif spec["kind"] == "sb3":
-        from training.agents import ALGOS, numpy_actor
+        from lexbus.training.agents import ALGOS, numpy_actor
 
         cls = ALGOS[spec["algo"]][0]
         model = cls.load(str(folder / spec["model"]), device="cpu")

@@ -5,8 +5,8 @@
   proposed (``shield.store_executed_action``): the transition (s, a_executed, r, s') is what
   happened, while (s, a_policy, r, s') pretends the unsafe action was safe.
 - :class:`AgentPolicy`: a trained model plus the observation pipeline it was trained with (the
-  :class:`training.features.FeatureMap` and, with ``normalize``, VecNormalize's running mean and
-  variance), acting from raw ``BusDecel-v0`` observations with stable-baselines3's ``predict``
+  :class:`lexbus.training.features.FeatureMap` and, with ``normalize``, VecNormalize's running mean
+  and variance), acting from raw ``BusDecel-v0`` observations with stable-baselines3's ``predict``
   signature.
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from training.features import FeatureMap
+from lexbus.training.features import FeatureMap
 
 
 class ExecutedActionMixin:
@@ -73,7 +73,7 @@ def algo_class(algo: str, store_executed_action: bool = False) -> type[BaseAlgor
 
 
 def numpy_actor(model: BaseAlgorithm) -> Any:
-    """The deterministic actor of an SB3 MlpPolicy as a :class:`training.imitation.NumpyMLP`
+    """The deterministic actor of an SB3 MlpPolicy as a :class:`lexbus.training.imitation.NumpyMLP`
     (no torch call per decision: ~10 us instead of ~100 us to ms under load), or None when the
     policy is not a plain MLP (gSDE, a custom extractor, mixed activations).
 
@@ -83,7 +83,7 @@ def numpy_actor(model: BaseAlgorithm) -> Any:
     import torch.nn as nn
     from stable_baselines3.common.torch_layers import FlattenExtractor
 
-    from training.imitation import NumpyMLP
+    from lexbus.training.imitation import NumpyMLP
 
     policy = model.policy
     if isinstance(model, SAC):

@@ -1,15 +1,15 @@
 """Compare a learning agent with ``LexMPC("strict")`` on validation episodes (issue 5 targets).
 
-    python -m training.evaluate sac-shield --episodes 20
-    python -m training.evaluate runs/sac-project-0 --episodes 20 --json out.json
+    python -m lexbus.training.evaluate sac-shield --episodes 20
+    python -m lexbus.training.evaluate runs/sac-project-0 --episodes 20 --json out.json
 
 The agent is a pretrained name (``training.load_pretrained``) or a run folder of
 ``training.train``; a shielded agent drives inside its ``MPCShield``. Both drive the *default*
 ``BusDecel-v0`` config (or ``--env-config FILE``) on the validation seeds 1_000_000 + i
-(:func:`training.seeds.validation_seeds`), never the test seeds.
+(:func:`lexbus.training.seeds.validation_seeds`), never the test seeds.
 
 Per controller: collisions; *avoidable* collisions, as in issue 4's benchmark
-(:func:`controllers.shield.random_policy_benchmark`): for an object or person hit, the strict
+(:func:`lexbus.controllers.shield.random_policy_benchmark`): for an object or person hit, the strict
 LexMPC planning from the agent's state at the moment that obstacle first showed in the
 observation (on the absolute 1 s grid) finds a collision-free plan; for a lead vehicle hit, the
 strict LexMPC finished the same seed without collision. Also ``same_seed_avoided``: collisions in
@@ -36,11 +36,11 @@ import gymnasium as gym
 import numpy as np
 import yaml
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from controllers.motion import time_to_grid_point
-from controllers.mpc import LexMPC
-from controllers.shield import MPCShield
-from training.seeds import validation_seeds
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.controllers.motion import time_to_grid_point
+from lexbus.controllers.mpc import LexMPC
+from lexbus.controllers.shield import MPCShield
+from lexbus.training.seeds import validation_seeds
 
 
 @dataclass
@@ -90,7 +90,7 @@ def run_episodes(policy: Any, seeds: Sequence[int], env_config: Mapping[str, Any
     """Drive ``policy`` (SB3 ``predict``) over ``seeds``; with ``mpc_policy`` set, the policy is
     a fresh ``LexMPC(mpc_policy)`` bound to the env in every episode instead. ``shield``: None
     or an :class:`MPCShield` mode."""
-    env: gym.Env = gym.make("bus_env:BusDecel-v0", config=dict(env_config or {}))
+    env: gym.Env = gym.make("lexbus:BusDecel-v0", config=dict(env_config or {}))
     if shield is not None:
         env = MPCShield(env, mode=shield, config=dict(shield_config or {}))
     base = env.unwrapped
@@ -246,7 +246,7 @@ def _print(result: Mapping[str, Any]) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m training.evaluate",
+    parser = argparse.ArgumentParser(prog="python -m lexbus.training.evaluate",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("agent", help="pretrained name (sac, sac-shield, ppo-shield, imitation, "
                                       "imitation-shield), a training run folder, or 'all' "
@@ -261,7 +261,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from training import PRETRAINED, load_agent
+    from lexbus.training import PRETRAINED, load_agent
 
     env_config = yaml.safe_load(args.env_config.read_text()) if args.env_config else {}
     if args.agent == "all":

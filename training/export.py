@@ -1,7 +1,7 @@
 """Copy a training run into ``training/pretrained/`` under a pretrained name.
 
-    python -m training.export /work/t5runs/sac-shield-s0 sac-shield [--best]
-    python -m training.export --table          # the README table of the shipped agents
+    python -m lexbus.training.export RUN_DIR sac-shield [--best]   # RUN_DIR: a train --run-dir
+    python -m lexbus.training.export --table          # the README table of the shipped agents
 
 Writes ``{name}.json`` (the run's ``agent.json`` with the model file renamed and the run's
 ``meta.json`` and validation summary attached) and the model (``{name}.zip`` or ``{name}.npz``).
@@ -17,7 +17,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from training import pretrained_dir
+from lexbus.training import pretrained_dir
 
 
 def export(run: Path, name: str, best: bool = False, dest: Path | None = None) -> Path:
@@ -66,7 +66,7 @@ def readme_table(dest: Path | None = None) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m training.export",
+    parser = argparse.ArgumentParser(prog="python -m lexbus.training.export",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, nargs="?")
     parser.add_argument("name", nargs="?")

@@ -30,7 +30,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from bus_env.observation import OBSERVATION_FIELDS
+from lexbus.bus_env.observation import OBSERVATION_FIELDS
 
 #: (field, scale): feature = obs[field] / scale.
 _SCALED: tuple[tuple[str, str], ...] = (

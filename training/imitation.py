@@ -1,7 +1,8 @@
 """A small MLP imitating ``LexMPC("strict")`` (10): behaviour cloning, then DAgger (amortised MPC).
 
-    python -m training.imitation --out runs/imitation --seed 0
-    python -m training.imitation --bc-episodes 10 --dagger-iters 1 --dagger-episodes 3 --out /tmp/im
+    python -m lexbus.training.imitation --out runs/imitation --seed 0
+    python -m lexbus.training.imitation --bc-episodes 10 --dagger-iters 1 --dagger-episodes 3 \
+        --out runs/imitation
 
 Data. The expert drives random scenarios of the training seeds (0..999_999, as the RL agents)
 and every visited observation is labelled with its action (behaviour cloning). DAgger
@@ -16,7 +17,7 @@ state always belongs to the trajectory being labelled (off its plan it re-plans 
 state). The net sees what determines that behaviour: the phase within the 1 s grid
 (phi, sin 2 pi phi, cos 2 pi phi), the last commanded jerk and the current and commanded
 acceleration, besides the scaled world fields and the comfortable braking demand
-(:class:`training.features.FeatureMap`).
+(:class:`lexbus.training.features.FeatureMap`).
 
 The fitted net is exported to numpy (:class:`NumpyMLP`): one decision is a few small matrix
 products, no torch call (torch costs ~20-50 us per call for a single observation).
@@ -40,10 +41,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from controllers.mpc import LexMPC
-from training.features import FeatureConfig, FeatureMap
-from training.seeds import TRAIN_SEED_LIMIT, validation_seeds
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.controllers.mpc import LexMPC
+from lexbus.training.features import FeatureConfig, FeatureMap
+from lexbus.training.seeds import TRAIN_SEED_LIMIT, validation_seeds
 
 #: Training scenarios: the RL agents' (shorter routes, more obstacles); the policy runs on the
 #: default config (same spawn models, same observation).
@@ -286,7 +287,7 @@ def train_imitation(config: ImitationConfig, out: str | Path | None = None,
     """Behaviour cloning then DAgger; writes ``imitation.npz``, ``agent.json``,
     ``metrics.json`` into ``out`` when given. Returns the net and the metrics."""
     t_start = time.perf_counter()
-    env = gym.make("bus_env:BusDecel-v0", config=dict(config.env_config))
+    env = gym.make("lexbus:BusDecel-v0", config=dict(config.env_config))
     expert = LexMPC("strict", env=env)
     fmap = FeatureMap(FeatureConfig.from_env(env))
     rng = np.random.default_rng(config.seed)
@@ -307,7 +308,7 @@ def train_imitation(config: ImitationConfig, out: str | Path | None = None,
         beta *= 0.5
     env.close()
     # held-out: the default env config on validation seeds
-    eval_env = gym.make("bus_env:BusDecel-v0", config=dict(config.heldout_env_config))
+    eval_env = gym.make("lexbus:BusDecel-v0", config=dict(config.heldout_env_config))
     eval_expert = LexMPC("strict", env=eval_env)
     seeds = validation_seeds(config.heldout_episodes)
     max_jerk = float(eval_env.unwrapped.config["max_jerk"])
@@ -321,7 +322,7 @@ def train_imitation(config: ImitationConfig, out: str | Path | None = None,
         log(f"held-out MAE (normalised jerk): expert states "
             f"{metrics['heldout_expert_states']['mae']:.4f}, net-driven states "
             f"{metrics['heldout_net_states']['mae']:.4f}")
-    from training.agents import AgentPolicy
+    from lexbus.training.agents import AgentPolicy
 
     obs, _ = eval_env.reset(seed=validation_seeds(1)[0])
     policy = AgentPolicy(model, fmap)
@@ -359,7 +360,7 @@ class _Call:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m training.imitation",
+    parser = argparse.ArgumentParser(prog="python -m lexbus.training.imitation",
                                      description=__doc__.splitlines()[0])
     d = ImitationConfig()
     parser.add_argument("--out", type=Path, default=Path("runs/imitation"))
@@ -392,9 +393,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, json.JSONDecodeError) as err:
         parser.error(str(err))
     _, metrics = train_imitation(cfg, args.out)
-    meta = {"command": "python -m training.imitation " + " ".join(argv or sys.argv[1:]),
+    meta = {"command": "python -m lexbus.training.imitation " + " ".join(argv or sys.argv[1:]),
             "seed": args.seed, "wall_seconds": metrics["wall_seconds"]}
-    from training.train import git_commit
+    from lexbus.training.train import git_commit
 
     meta["git_commit"] = git_commit()
     (args.out / "meta.json").write_text(json.dumps(meta, indent=1))

@@ -7,7 +7,7 @@ A ``BusDecel-v0`` episode without a named scenario is a pure function of its res
 set         seeds                used by
 =========== ==================== =======================================================
 training    0 .. 999_999         every training reset (:class:`TrainSeeds` draws from it)
-validation  1_000_000 + i        ``EvalCallback`` during training, :mod:`training.evaluate`
+validation  1_000_000 + i        ``EvalCallback`` during training, :mod:`lexbus.training.evaluate`
 test        2_000_000 + i        the evaluation suites' final tables only, never training
 =========== ==================== =======================================================
 

@@ -1,6 +1,6 @@
 """Train a stable-baselines3 agent (PPO, SAC, TD3) on ``BusDecel-v0``, with or without the shield.
 
-    python -m training.train --algo sac --shield project --timesteps 100000 --seed 0
+    python -m lexbus.training.train --algo sac --shield project --timesteps 100000 --seed 0
     lexbus train --algo ppo --n-envs 2 --config my_ppo.yaml --run-dir runs/ppo
     lexbus train --algo sac --resume runs/sac/checkpoints/model_50000_steps.zip --timesteps 200000
 
@@ -16,19 +16,19 @@ rl-baselines3-zoo's shape: one section per env id (``BusDecel-v0``) with ``n_tim
 - ``shield``: ``mode`` (``none``, ``project``, ``override``; ``--shield`` overrides),
   ``intervention_penalty`` (subtracted from the reward whenever the shield acts),
   ``store_executed_action`` (off-policy algorithms: the replay buffer gets the shield's executed
-  action instead of the policy's), ``config`` (more :class:`controllers.shield.ShieldConfig`
+  action instead of the policy's), ``config`` (more :class:`lexbus.controllers.shield.ShieldConfig`
   fields);
 - ``eval``: ``freq`` (steps per env between evaluations), ``episodes`` (validation seeds
   1_000_000 + i, the same at every evaluation), ``final_episodes`` (the agent vs LexMPC report
-  of :mod:`training.evaluate` written to ``metrics.json``; 0 = skip);
+  of :mod:`lexbus.training.evaluate` written to ``metrics.json``; 0 = skip);
 - ``checkpoint``: ``freq`` (steps per env), ``save_replay_buffer``.
 
-Training resets draw their scenario seeds from 0..999_999 (:class:`training.seeds.TrainSeeds`).
-The run folder holds ``model.zip`` (and ``vecnormalize.pkl``), ``agent.json`` (what
-``training.load_agent`` needs), ``config.yaml`` (the exact resolved config), ``meta.json`` (seed,
-git commit, command, versions, wall time), ``metrics.json`` (training statistics and the
-validation report), ``checkpoints/``, ``eval/`` (best model, evaluations.npz) and ``tb/``
-(TensorBoard, only if tensorboard is installed).
+Training resets draw their scenario seeds from 0..999_999
+(:class:`lexbus.training.seeds.TrainSeeds`). The run folder holds ``model.zip`` (and
+``vecnormalize.pkl``), ``agent.json`` (what ``training.load_agent`` needs), ``config.yaml`` (the
+exact resolved config), ``meta.json`` (seed, git commit, command, versions, wall time),
+``metrics.json`` (training statistics and the validation report), ``checkpoints/``, ``eval/`` (best
+model, evaluations.npz) and ``tb/`` (TensorBoard, only if tensorboard is installed).
 """
 
 from __future__ import annotations
@@ -62,11 +62,11 @@ from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckA
 from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
-import bus_env  # noqa: F401  (registers BusDecel-v0)
-from controllers.shield import MODES, MPCShield
-from training.agents import algo_class
-from training.features import FeatureConfig
-from training.seeds import FixedSeeds, TrainSeeds, validation_seeds
+import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.controllers.shield import MODES, MPCShield
+from lexbus.training.agents import algo_class
+from lexbus.training.features import FeatureConfig
+from lexbus.training.seeds import FixedSeeds, TrainSeeds, validation_seeds
 
 ENV_ID = "BusDecel-v0"
 SHIELD_CHOICES = ("none", *MODES)
@@ -83,7 +83,7 @@ _CHECKPOINT_DEFAULTS = {"freq": 50_000, "save_replay_buffer": False}
 # ---------------------------------------------------------------------------- configuration
 def default_config_path(algo: str) -> Path:
     """The packaged YAML of ``algo`` (``training/configs/{algo}.yaml``)."""
-    path = resources.files("training") / "configs" / f"{algo}.yaml"
+    path = resources.files("lexbus.training") / "configs" / f"{algo}.yaml"
     if not path.is_file():
         raise ValueError(f"no packaged config for algo {algo!r}")
     return Path(str(path))
@@ -120,7 +120,7 @@ def load_config(algo: str, path: str | Path | None = None) -> dict[str, Any]:
     cfg.setdefault("policy", "MlpPolicy")
     cfg.setdefault("n_envs", 1)
     cfg.setdefault("normalize", False)
-    cfg.setdefault("env_wrapper", ["training.features.BusFeatures"])
+    cfg.setdefault("env_wrapper", ["lexbus.training.features.BusFeatures"])
     cfg.setdefault("env_config", {})
     cfg.setdefault("eval_env_config", {})
     if "n_timesteps" not in cfg:
@@ -265,12 +265,12 @@ def git_commit() -> str | None:
 
 def agent_spec(algo: str, cfg: Mapping[str, Any], model_file: str,
                vecnorm: VecNormalize | None) -> dict[str, Any]:
-    """What :func:`training.load_agent` needs to rebuild the deployable policy."""
+    """What :func:`lexbus.training.load_agent` needs to rebuild the deployable policy."""
     env = gym.make(f"bus_env:{ENV_ID}", config=dict(cfg["env_config"]))
     spec: dict[str, Any] = {
         "kind": "sb3", "algo": algo, "model": model_file,
         "feature_config": FeatureConfig.from_env(env).as_dict()
-        if "training.features.BusFeatures" in str(cfg["env_wrapper"]) else None,
+        if "lexbus.training.features.BusFeatures" in str(cfg["env_wrapper"]) else None,
         "normalize": None,
         "shield": {"mode": None if cfg["shield"]["mode"] == "none" else cfg["shield"]["mode"],
                    "config": dict(cfg["shield"].get("config") or {})},
@@ -434,8 +434,8 @@ def train(algo: str, cfg: dict[str, Any], *, seed: int = 0, timesteps: int | Non
                                        "mean_return": data["results"].mean(axis=1).tolist()}
     n_final = int(cfg["eval"]["final_episodes"])
     if n_final > 0:
-        from training import load_agent
-        from training.evaluate import compare
+        from lexbus.training import load_agent
+        from lexbus.training.evaluate import compare
 
         agent = load_agent(run)
         metrics["validation"] = compare(agent.policy, n_final, cfg["eval_env_config"],
@@ -444,7 +444,7 @@ def train(algo: str, cfg: dict[str, Any], *, seed: int = 0, timesteps: int | Non
     (run / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=1))
     meta = {"algo": algo, "seed": seed, "timesteps": int(model.num_timesteps), "n_envs": k,
             "shield": cfg["shield"]["mode"], "git_commit": git_commit(),
-            "command": "python -m training.train " + " ".join(argv or []),
+            "command": "python -m lexbus.training.train " + " ".join(argv or []),
             "resumed_from": None if resume is None else str(resume),
             "wall_seconds": time.perf_counter() - t_start, "learn_seconds": learn_seconds,
             "python": platform.python_version(), "versions": _versions(),
@@ -465,7 +465,7 @@ def _versions() -> dict[str, str]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="python -m training.train",
+    parser = argparse.ArgumentParser(prog="python -m lexbus.training.train",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--algo", required=True, choices=("ppo", "sac", "td3"))
     parser.add_argument("--shield", choices=SHIELD_CHOICES, default=None,
