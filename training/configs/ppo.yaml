@@ -7,7 +7,7 @@ BusDecel-v0:
   n_envs: 2
   normalize: "dict(norm_obs=False, norm_reward=True)"
   env_wrapper:
-    - training.features.BusFeatures
+    - lexbus.training.features.BusFeatures
   n_steps: 1024
   batch_size: 256
   n_epochs: 10

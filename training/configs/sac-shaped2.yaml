@@ -5,7 +5,7 @@ BusDecel-v0:
   n_envs: 1
   normalize: false
   env_wrapper:
-  - training.features.BusFeatures
+  - lexbus.training.features.BusFeatures
   learning_rate: 0.0003
   buffer_size: 200000
   batch_size: 256
