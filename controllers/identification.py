@@ -40,7 +40,7 @@ a non-constant offset).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -255,8 +255,11 @@ class _L1Problem:
 
 
 def identify(logs: ActuatorLog | Sequence[ActuatorLog],
-             settings: IdentificationSettings | None = None) -> ActuatorEstimate:
+             settings: IdentificationSettings | None = None,
+             progress: Callable[[Iterable[int]], Iterable[int]] | None = None) -> ActuatorEstimate:
     """Estimate the actuator's delay (s) and offset (m/s^2) from one or more logs, eq. (12).
+
+    ``progress`` wraps the iterable of bootstrap resamples (e.g. ``tqdm``) to show progress.
 
     Raises ValueError for an empty list, a log that is too short (fewer than
     :data:`MIN_SAMPLES` moving samples after ``max_delay``) or whose desired acceleration is
@@ -281,7 +284,8 @@ def identify(logs: ActuatorLog | Sequence[ActuatorLog],
     bd = bo = np.zeros(0)
     if s.bootstrap > 0:
         rng = np.random.default_rng(s.seed)
-        est = np.array([prob.fit(prob.block_resample(rng))[:2] for _ in range(s.bootstrap)])
+        draws = range(s.bootstrap) if progress is None else progress(range(s.bootstrap))
+        est = np.array([prob.fit(prob.block_resample(rng))[:2] for _ in draws])
         bd, bo = est[:, 0], est[:, 1]
         d_std, o_std = float(np.std(bd, ddof=1)), float(np.std(bo, ddof=1))
         d_ci = (float(np.percentile(bd, 2.5)), float(np.percentile(bd, 97.5)))

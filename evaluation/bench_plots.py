@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import math
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,27 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from lexbus.bus_env.params import BusParams  # noqa: E402
+from lexbus.evaluation.registry import CONTROLLERS  # noqa: E402
+
+#: Distinct colours: tab10's ten, then tab20's ten lighter ones (bars of those get a hatch).
+_PALETTE = [plt.get_cmap("tab10")(i) for i in range(10)] + [
+    plt.get_cmap("tab20")(2 * i + 1) for i in range(10)]
+_HATCHES = ("", "////", "....", "xxxx")
+
+
+def controller_style(name: str) -> tuple[Any, str]:
+    """(colour, bar hatch) of a controller: fixed by its place in the registry, so that a
+    controller has the same colour in every figure of every run; other names by a stable hash."""
+    names = list(CONTROLLERS)
+    index = names.index(name) if name in names else len(names) + zlib.crc32(name.encode()) % 97
+    colour = _PALETTE[index % len(_PALETTE)]
+    return colour, _HATCHES[(index // 10) % len(_HATCHES)] if index >= 10 else ""
+
+
+def _ordered(names: Any) -> list[str]:
+    """Controller names in registry order (unknown names after, alphabetically)."""
+    known = {n: i for i, n in enumerate(CONTROLLERS)}
+    return sorted(dict.fromkeys(names), key=lambda n: (known.get(n, len(known)), n))
 
 #: (row key, axis label) of the bar panels.
 BAR_METRICS: tuple[tuple[str, str], ...] = (
@@ -44,7 +66,7 @@ def _value(row: dict[str, Any], key: str) -> tuple[float, float]:
 
 
 def draw_metric_bars(rows: list[dict[str, Any]], path: Path) -> Path:
-    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    controllers = _ordered(r["controller"] for r in rows)
     suites = list(dict.fromkeys(r["suite"] for r in rows))
     table = {(r["controller"], r["suite"]): r for r in rows}
     n = len(BAR_METRICS)
@@ -52,15 +74,20 @@ def draw_metric_bars(rows: list[dict[str, Any]], path: Path) -> Path:
     fig, axes = plt.subplots(math.ceil(n / cols), cols,
                              figsize=(5.2 * cols, 2.9 * math.ceil(n / cols)), squeeze=False)
     width = 0.8 / max(len(controllers), 1)
-    cmap = plt.get_cmap("tab20")
     x = np.arange(len(suites))
     for ax, (key, label) in zip(axes.flat, BAR_METRICS, strict=False):
         for i, c in enumerate(controllers):
             vals = [_value(table[(c, s)], key) if (c, s) in table else (math.nan, 0.0)
                     for s in suites]
-            ax.bar(x + (i - (len(controllers) - 1) / 2) * width, [v for v, _ in vals], width,
-                   yerr=[e for _, e in vals], color=cmap(i % 20), label=c, capsize=1.5,
-                   error_kw={"elinewidth": 0.6})
+            means = np.array([v for v, _ in vals])
+            half = np.array([e for _, e in vals])
+            # every metric here is >= 0: the interval is clipped at 0, not drawn below it
+            lower = np.minimum(half, np.where(np.isfinite(means), np.maximum(means, 0.0), 0.0))
+            colour, hatch = controller_style(c)
+            ax.bar(x + (i - (len(controllers) - 1) / 2) * width, means, width,
+                   yerr=np.vstack([lower, half]), color=colour, hatch=hatch, label=c,
+                   capsize=1.5, error_kw={"elinewidth": 0.6}, edgecolor="white", linewidth=0.3)
+        ax.set_ylim(bottom=0.0)
         ax.set_xticks(x, suites, rotation=20, fontsize=7)
         ax.set_ylabel(label, fontsize=8)
         ax.tick_params(axis="y", labelsize=7)
@@ -76,20 +103,19 @@ def draw_metric_bars(rows: list[dict[str, Any]], path: Path) -> Path:
 
 
 def draw_comfort_safety(rows: list[dict[str, Any]], path: Path) -> Path:
-    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    controllers = _ordered(r["controller"] for r in rows)
     suites = list(dict.fromkeys(r["suite"] for r in rows))
     markers = "osD^v<>pP*hX"
-    cmap = plt.get_cmap("tab20")
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.3))
     for ax, key, label in ((axes[0], "collision_rate", "collisions / episode"),
                            (axes[1], "passenger_falls", "passenger falls / episode")):
-        for i, c in enumerate(controllers):
+        for c in controllers:
             for j, s in enumerate(suites):
                 r = next((r for r in rows if r["controller"] == c and r["suite"] == s), None)
                 if r is None:
                     continue
                 ax.scatter(_value(r, "comfort_excess_time")[0], _value(r, key)[0],
-                           color=cmap(i % 20), marker=markers[j % len(markers)], s=28,
+                           color=controller_style(c)[0], marker=markers[j % len(markers)], s=28,
                            label=c if j == 0 else None)
         ax.set_xlabel("time above the comfort limit a_c per episode (s)")
         ax.set_ylabel(label)
@@ -110,11 +136,11 @@ def draw_trajectories(trajectories: dict[tuple[str, str], dict[int, dict[str, li
     runs = {c: eps[min(eps)] for (c, s), eps in trajectories.items() if s == suite and eps}
     if not runs:
         return None
-    cmap = plt.get_cmap("tab20")
     fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
-    for i, (c, tr) in enumerate(runs.items()):
-        axes[0].plot(tr["time"], tr["speed"], color=cmap(i % 20), lw=1.2, label=c)
-        axes[1].plot(tr["time"], tr["accel"], color=cmap(i % 20), lw=1.2)
+    for c in _ordered(runs):
+        tr, colour = runs[c], controller_style(c)[0]
+        axes[0].plot(tr["time"], tr["speed"], color=colour, lw=1.2, label=c)
+        axes[1].plot(tr["time"], tr["accel"], color=colour, lw=1.2)
     for lim, style in ((p.comfort_accel, ":"), (p.safety_accel, "--")):
         axes[1].axhline(-lim, color="k", ls=style, lw=0.8)
         axes[1].axhline(lim, color="k", ls=style, lw=0.8)

@@ -1,6 +1,6 @@
 """``lexbus bench``: controllers x suites x episodes -> Markdown table, CSV, JSON and plots.
 
-    lexbus bench --quick                                   # the README's main job, <= 3 min
+    lexbus bench --quick                                   # the README's main job
     lexbus bench                                           # every row, every suite, 100 episodes
     lexbus bench --suite paper,red-light --controllers lexmpc-strict,idm --episodes 20
     lexbus bench --backend ray --address auto              # the same on a Ray cluster
@@ -13,7 +13,7 @@ per episode, with the episode's seed. Chunks depend only on the command line, ne
 number of workers or the backend, so every backend returns the same numbers for the same seeds.
 
 Output (``--out DIR``, default ``results/bench-<time>``): ``results.json`` (a list of rows, one
-per (controller, suite), with the keys of DESIGN.md §3 "Benchmark output" and more, see
+per (controller, suite), with the keys of docs/design.md, "Benchmark output", and more, see
 :func:`lexbus.evaluation.metrics.aggregate`), ``results.csv``, ``episodes.csv`` (one line per
 episode), ``table.md``, ``summary.md`` (per controller, means over the suites),
 ``timing.csv`` (worker seconds and steps per controller and suite: where the time goes),
@@ -40,8 +40,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from tqdm import tqdm
 
+from lexbus.argtypes import (
+    existing_file,
+    positive_int,
+    user_errors,
+    writable_dir,
+    writable_file,
+)
 from lexbus.evaluation.metrics import EpisodeMetrics, EpisodeRecorder, aggregate
 from lexbus.evaluation.registry import (
     CONTROLLERS,
@@ -78,6 +86,34 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("decision_ms_median", "ms med", "{:.3f}"),
     ("decision_ms_p99", "ms p99", "{:.2f}"),
 )
+
+#: What each column of the tables means (printed below them, :func:`column_legend`).
+COLUMN_MEANINGS: dict[str, str] = {
+    "n": "episodes",
+    "suites": "suites averaged",
+    "coll.": "collisions per episode",
+    "avoid.": "collisions the strict LexMPC could have avoided from when the obstacle appeared",
+    "v_imp m/s": "mean impact speed of the collisions",
+    "t>a_c s": "seconds per episode with |a| above the comfort limit a_c = 1.23 m/s²",
+    "t>a_max s": "seconds per episode with |a| above the passenger-safety limit a_max = 3.7 m/s²",
+    "steps": "recovery steps of the simulated standing passengers per episode",
+    "falls": "passenger falls per episode",
+    "jerk rms": "RMS jerk (m/s³)",
+    "jolt m/s²": "largest |a| just before the bus came to rest (the stop jolt, Sec. VI)",
+    "v/v_des": "mean speed over the desired speed",
+    "time s": "episode duration",
+    "stop err m": "distance to the stop line when the bus first rests near one it must stop at",
+    "red run": "red lights crossed per episode",
+    "region V s": "seconds per episode with a pedestrian in region V of Fig. 8 (Sec. VII)",
+    "shield": "steps per episode where the shield changed the action",
+    "ms med": "median decision time (policy plus shield), ms",
+    "ms p99": "99th percentile decision time, ms",
+}
+
+
+def column_legend(headers: Sequence[str]) -> str:
+    """A Markdown legend of the table headers (``header: meaning`` items)."""
+    return "\n".join(f"- `{h}`: {COLUMN_MEANINGS[h]}" for h in headers if h in COLUMN_MEANINGS)
 
 
 @dataclass(frozen=True)
@@ -195,19 +231,28 @@ def _worker_environment() -> Iterator[None]:
 def _run_local(chunks: Sequence[Chunk], workers: int, progress: bool
                ) -> Iterable[ChunkResult]:
     total = sum(len(c.episodes) for c in chunks)
-    bar = tqdm(total=total, unit="ep", desc="bench", disable=not progress, file=sys.stderr)
+    # Until the first chunk is done the bar says why it waits (workers import the project and
+    # build their env and controllers first).
+    bar = tqdm(total=total, unit="ep", desc="bench (starting workers)", disable=not progress,
+               file=sys.stderr)
+
+    def advance(n: int) -> None:
+        if bar.n == 0:
+            bar.set_description("bench", refresh=False)
+        bar.update(n)
+
     try:
         if workers <= 1:
             for c in chunks:
                 res = run_chunk(c)
-                bar.update(len(c.episodes))
+                advance(len(c.episodes))
                 yield res
             return
         with _worker_environment(), ProcessPoolExecutor(
                 max_workers=workers, mp_context=get_context("spawn")) as pool:
             futures = {pool.submit(run_chunk, c): c for c in chunks}
             for fut in as_completed(futures):
-                bar.update(len(futures[fut].episodes))
+                advance(len(futures[fut].episodes))
                 yield fut.result()
     finally:
         bar.close()
@@ -318,6 +363,14 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def table_headers(summary: bool = False) -> list[str]:
+    """The headers of :func:`summary_table` (``summary``) or :func:`markdown_table`."""
+    if summary:
+        spec = {k: h for k, h, _ in TABLE_COLUMNS}
+        return ["suites"] + [spec[k] for k in SUMMARY_COLUMNS]
+    return ["n"] + [h for _, h, _ in TABLE_COLUMNS]
+
+
 #: Columns of :func:`summary_table` (means over the suites of each controller's rows).
 SUMMARY_COLUMNS: tuple[str, ...] = (
     "collision_rate", "avoidable_collision_rate", "comfort_excess_time", "safety_excess_time",
@@ -383,8 +436,10 @@ def write_results(result: BenchmarkResult, out: Path, command: str,
                 w.writerow([name, suite, f"{sec:.3f}", steps,
                             f"{1e6 * sec / steps:.1f}" if steps else ""])
         written.append(out / "timing.csv")
-    (out / "table.md").write_text(markdown_table(result.rows) + "\n")
-    (out / "summary.md").write_text(summary_table(result.rows) + "\n")
+    (out / "table.md").write_text(markdown_table(result.rows) + "\n\n"
+                                  + column_legend(table_headers()) + "\n")
+    (out / "summary.md").write_text(summary_table(result.rows) + "\n\n"
+                                    + column_legend(table_headers(summary=True)) + "\n")
     (out / "command.txt").write_text(command + "\n")
     written += [out / "table.md", out / "summary.md", out / "command.txt"]
     if plots and result.rows:
@@ -408,23 +463,24 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"a representative subset: suites {','.join(QUICK_SUITES)}, "
                              f"{QUICK_EPISODES} episodes each (at most ~3 min on 2 cores)")
     parser.add_argument("--suite", help="comma-separated suite names (default: all available)")
-    parser.add_argument("--suite-file", help="YAML file with more suites (same shape as "
-                                             "evaluation/suites.yaml)")
+    parser.add_argument("--suite-file", type=existing_file,
+                        help="YAML file with more suites (same shape as evaluation/suites.yaml)")
     parser.add_argument("--controllers", help="comma-separated controller names "
                                               "(default: all available)")
-    parser.add_argument("--episodes", type=int,
+    parser.add_argument("--episodes", type=positive_int,
                         help=f"test episodes per suite (default {DEFAULT_EPISODES}, quick "
                              f"{QUICK_EPISODES})")
     parser.add_argument("--split", default="test", choices=("train", "validation", "test"),
                         help="seed split to evaluate on (default test)")
-    parser.add_argument("--json", type=Path, help="also write the JSON rows here")
-    parser.add_argument("--out", type=Path, help="results folder (default results/bench-TIME)")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+    parser.add_argument("--json", type=writable_file, help="also write the JSON rows here")
+    parser.add_argument("--out", type=writable_dir,
+                        help="results folder (default results/bench-TIME)")
+    parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1,
                         help="parallel worker processes (default: all cores)")
     parser.add_argument("--backend", choices=("local", "ray"), default="local")
     parser.add_argument("--address", help="Ray cluster address (--backend ray; default: a "
                                           "local Ray instance with --workers CPUs)")
-    parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
+    parser.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                         help="episodes per task (default %(default)s)")
     parser.add_argument("--no-plots", action="store_true", help="skip the figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -434,8 +490,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
-    suites_all = load_suites(args.suite_file)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    with user_errors(parser, (ValueError, OSError, yaml.YAMLError)):
+        suites_all = load_suites(args.suite_file)
     if args.list:
         print("controllers:")
         for name, spec in CONTROLLERS.items():
@@ -448,14 +506,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     names = _split_list(args.suite) or (list(QUICK_SUITES) if args.quick else list(suites_all))
     unknown = [n for n in names if n not in suites_all]
     if unknown:
-        raise SystemExit(f"unknown suite(s) {unknown}; valid: {', '.join(suites_all)}")
+        parser.error(f"unknown suite(s) {unknown}; valid: {', '.join(suites_all)}")
     suites = []
     for n in names:
         if suites_all[n].available:
             suites.append(suites_all[n])
         elif args.suite:
-            raise SystemExit(f"suite {n!r} needs {suites_all[n].env_id}, which is not "
-                             "registered")
+            parser.error(f"suite {n!r} needs {suites_all[n].env_id}, which is not registered")
         else:
             print(f"skipping suite {n!r}: {suites_all[n].env_id} is not registered",
                   file=sys.stderr)
@@ -463,8 +520,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         n for n in controller_names() if CONTROLLERS[n].quick or not args.quick]
     for n in controllers:
         if n not in CONTROLLERS:
-            raise SystemExit(f"unknown controller {n!r}; valid: {', '.join(CONTROLLERS)}")
-    episodes = args.episodes or (QUICK_EPISODES if args.quick else DEFAULT_EPISODES)
+            parser.error(f"unknown controller {n!r}; valid: {', '.join(CONTROLLERS)}")
+    episodes = args.episodes if args.episodes is not None else (
+        QUICK_EPISODES if args.quick else DEFAULT_EPISODES)
+    with user_errors(parser):
+        for suite in suites:
+            suite.check(episodes, args.split)
     print(f"lexbus bench: {len(controllers)} controllers x {len(suites)} suites x {episodes} "
           f"episodes, {args.workers} workers ({args.backend})", file=sys.stderr)
     result = run_benchmark(controllers, suites, episodes, workers=args.workers,
@@ -478,6 +539,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(markdown_table(result.rows))
     print("\nPer controller, means over the suites:\n")
     print(summary_table(result.rows))
+    print("\nColumns:\n" + column_legend(table_headers()))
     busiest = sorted(result.worker_seconds.items(), key=lambda kv: -kv[1])
     share = ", ".join(f"{k} {v:.0f} s" for k, v in busiest[:6])
     print(f"\n{len(result.episodes)} episodes in {result.seconds:.1f} s wall; worker time by "

@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 
 import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.argtypes import seed
 from lexbus.bus_env.scenario import SCENARIO_NAMES
 from lexbus.controllers.mpc import POLICIES, LexMPC
 
@@ -60,7 +61,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--scenario", default="paper-fig4",
                         help=f"named scenario ({', '.join(SCENARIO_NAMES)}) or 'random'")
     parser.add_argument("--policy", default="by_kind", choices=POLICIES)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed, default=0)
     args = parser.parse_args(argv)
     scenario = None if args.scenario == "random" else args.scenario
     if scenario is not None and scenario not in SCENARIO_NAMES:

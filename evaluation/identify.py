@@ -35,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 import lexbus  # noqa: F401  (registers BusDecel-v0)
+from lexbus.argtypes import finite_float, nonnegative_int, positive_float, seed, writable_file
 from lexbus.bus_env.actuator_log import (
     ActuatorLog,
     ActuatorLogger,
@@ -116,6 +117,15 @@ def _fmt_pm(value: float, std: float, ci: tuple[float, float], unit: str, digits
     return s
 
 
+def _bootstrap_progress(quiet: bool) -> Any:
+    """A tqdm wrapper for the bootstrap resamples (on stderr; None with ``quiet``)."""
+    if quiet:
+        return None
+    from tqdm import tqdm
+
+    return lambda it: tqdm(it, desc="bootstrap", unit="fit", leave=False, mininterval=0.5)
+
+
 def _identify_main(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="lexbus identify",
@@ -125,19 +135,22 @@ def _identify_main(argv: Sequence[str]) -> int:
                         help="CSV with header time,desired,measured[,speed]")
     parser.add_argument("--json", action="store_true",
                         help='print {"delay": s, "offset": m/s^2, ...} as JSON')
-    parser.add_argument("--plot", metavar="PATH", help="draw Fig. 7's panels to this PNG")
-    parser.add_argument("--max-delay", type=float, default=1.0, help="largest delay searched (s)")
-    parser.add_argument("--bootstrap", type=int, default=200,
+    parser.add_argument("--plot", metavar="PATH", type=writable_file,
+                        help="draw Fig. 7's panels to this PNG")
+    parser.add_argument("--max-delay", type=positive_float, default=1.0,
+                        help="largest delay searched (s)")
+    parser.add_argument("--bootstrap", type=nonnegative_int, default=200,
                         help="block-bootstrap resamples for the uncertainty (0: none)")
-    parser.add_argument("--block", type=float, default=1.0, help="bootstrap block length (s)")
-    parser.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    parser.add_argument("--block", type=positive_float, default=1.0,
+                        help="bootstrap block length (s)")
+    parser.add_argument("--seed", type=seed, default=0, help="bootstrap seed")
     args = parser.parse_args(argv)
     try:
         settings = IdentificationSettings(max_delay=args.max_delay, bootstrap=args.bootstrap,
                                           block=args.block, seed=args.seed)
         logs = [read_actuator_log(p) for p in args.logs]
         t0 = time.perf_counter()
-        est = identify(logs, settings)
+        est = identify(logs, settings, progress=_bootstrap_progress(args.json))
         elapsed = time.perf_counter() - t0
     except (ValueError, OSError) as err:
         parser.error(str(err))
@@ -167,18 +180,19 @@ def _simulate_main(argv: Sequence[str]) -> int:
         prog="lexbus identify simulate",
         description="Write an actuator log (time,desired,measured) of one BusDecel-v0 episode "
                     "driven by the uncompensated LexMPC through an actuator model.")
-    parser.add_argument("out", metavar="OUT.csv")
+    parser.add_argument("out", metavar="OUT.csv", type=writable_file)
     parser.add_argument("--scenario", default="paper-fig3", choices=SCENARIO_NAMES)
     parser.add_argument("--policy", default="strict", choices=POLICIES)
-    parser.add_argument("--delay", type=float, default=None,
+    parser.add_argument("--delay", type=finite_float(0.0), default=None,
                         help="actuator delay (s); default the paper's 0.2")
-    parser.add_argument("--offset", type=float, default=None,
+    parser.add_argument("--offset", type=finite_float(), default=None,
                         help="actuator offset (m/s^2); default the paper's 0.42")
-    parser.add_argument("--noise", type=float, default=0.05,
+    parser.add_argument("--noise", type=finite_float(0.0), default=0.05,
                         help="measurement noise std on the measured column (m/s^2), "
                              "default 0.05")
-    parser.add_argument("--dt", type=float, default=0.1, help="control and log period (s)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--dt", type=positive_float, default=0.1,
+                        help="control and log period (s)")
+    parser.add_argument("--seed", type=seed, default=0)
     parser.add_argument("--compensated", action="store_true",
                         help="drive with the compensated LexMPC instead")
     parser.add_argument("--speed", action="store_true", help="also write a speed column")

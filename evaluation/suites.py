@@ -111,6 +111,18 @@ class Suite:
         """``options`` for ``env.reset`` replaying ``episode``."""
         return {"scenario": episode.scenario} if episode.scenario else None
 
+    def check(self, episodes: int, split: str = "test") -> None:
+        """Raise ValueError unless ``episodes`` episodes of ``split`` can run: enough seeds in
+        the range, a config the env accepts and scenario names it knows (one env is made and
+        reset once per scenario)."""
+        self.seed(episodes - 1, split)
+        env = self.make_env()
+        try:
+            for name in self.scenarios or (None,):
+                env.reset(seed=self.seeds[split][0], options={"scenario": name} if name else None)
+        finally:
+            env.close()
+
     @property
     def available(self) -> bool:
         """Whether its env is registered (BusTraffic-v0 arrives with its issue)."""

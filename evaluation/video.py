@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from lexbus.argtypes import file_name, positive_float, seed, writable_dir
+
 CONTROLLERS = ("lexmpc-strict", "lexmpc-at-all-cost", "lexmpc-by-kind", "zero", "random")
 ENVS = ("BusTraffic-v0", "BusDecel-v0")
 
@@ -92,6 +94,17 @@ def record_episode(env_id: str = "BusTraffic-v0", out: str | os.PathLike = "vide
             "fps": video.frames_per_sec}
 
 
+def scenario_names(env_id: str) -> tuple[str, ...]:
+    """The named scenarios of ``env_id`` (one of :data:`ENVS`)."""
+    if env_id == "BusTraffic-v0":
+        from lexbus.bus_env.traffic import TRAFFIC_SCENARIOS
+
+        return TRAFFIC_SCENARIOS
+    from lexbus.bus_env.scenario import SCENARIO_NAMES
+
+    return SCENARIO_NAMES
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m lexbus.evaluation.video",
                                      description=__doc__.split("\n\n")[0])
@@ -100,12 +113,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--scenario", default=None,
                         help="named scenario (BusTraffic-v0: brake-cutin, curve; BusDecel-v0: "
                              "paper-fig2 ... paper-fig9); default: random")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--time-limit", type=float, default=None,
+    parser.add_argument("--seed", type=seed, default=0)
+    parser.add_argument("--time-limit", type=positive_float, default=None,
                         help="episode length (s); default: the env's")
-    parser.add_argument("--out", default="videos", help="output folder (default videos/)")
-    parser.add_argument("--name", default=None, help="file name prefix (default: the env's)")
+    parser.add_argument("--out", type=writable_dir, default="videos",
+                        help="output folder (default videos/)")
+    parser.add_argument("--name", type=file_name, default=None,
+                        help="file name prefix, a plain name (default: the env's)")
     args = parser.parse_args(argv)
+    known = scenario_names(args.env)
+    if args.scenario is not None and args.scenario not in known:
+        parser.error(f"unknown scenario {args.scenario!r} for {args.env}; "
+                     f"choose from {', '.join(known)}")
     from gymnasium.error import DependencyNotInstalled
 
     try:
