@@ -3,7 +3,7 @@
 Both envs are made with ``gym.make`` in the same process, driven by uniformly random actions
 drawn beforehand (so the action sampler is not what is timed), episodes that end are reset
 inside the timed loop (as in training), best of ``repeats`` timings. Besides steps per second
-(the issue's measure) the simulated time per wall-clock second is reported: one
+(the measure of the target) the simulated time per wall-clock second is reported: one
 ``BusTraffic-v0`` step is its control period ``dt`` (0.1 s), one ``highway-fast-v0`` step is one
 second of its simulation (policy frequency 1 Hz, five 0.2 s simulation steps).
 """

@@ -1,4 +1,4 @@
-"""The benchmark's controllers by name (DESIGN.md §3 "Benchmark output").
+"""The benchmark's controllers by name (docs/design.md, "Benchmark output").
 
 Each :class:`ControllerSpec` builds, for a fresh env of a suite, the env the episode runs in
 (possibly wrapped in :class:`lexbus.controllers.MPCShield`) and the policy that drives it (anything

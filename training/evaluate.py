@@ -1,4 +1,4 @@
-"""Compare a learning agent with ``LexMPC("strict")`` on validation episodes (issue 5 targets).
+"""Compare a learning agent with ``LexMPC("strict")`` on validation episodes, against targets.
 
     python -m lexbus.training.evaluate sac-shield --episodes 20
     python -m lexbus.training.evaluate runs/sac-project-0 --episodes 20 --json out.json
@@ -8,16 +8,17 @@ The agent is a pretrained name (``training.load_pretrained``) or a run folder of
 ``BusDecel-v0`` config (or ``--env-config FILE``) on the validation seeds 1_000_000 + i
 (:func:`lexbus.training.seeds.validation_seeds`), never the test seeds.
 
-Per controller: collisions; *avoidable* collisions, as in issue 4's benchmark
-(:func:`lexbus.controllers.shield.random_policy_benchmark`): for an object or person hit, the strict
-LexMPC planning from the agent's state at the moment that obstacle first showed in the
+Per controller: collisions; *avoidable* collisions, as in the shield's benchmark
+(:func:`lexbus.evaluation.shield_eval.random_policy_benchmark`): for an object or person hit, the
+strict LexMPC planning from the agent's state at the moment that obstacle first showed in the
 observation (on the absolute 1 s grid) finds a collision-free plan; for a lead vehicle hit, the
 strict LexMPC finished the same seed without collision. Also ``same_seed_avoided``: collisions in
 episodes the strict LexMPC finished without one (the world reacts to the bus, so this is only a
 rough cross-check). Steps with |a| > a_max (the env's
 ``safety_excess_time`` > 0); mean speed (total distance / total time, m/s); passenger recovery
-steps and falls; shield interventions; decision time. The issue's targets for the shielded SAC:
-0 avoidable collisions, 0 a_max steps, mean speed >= 95 % of LexMPC's, passenger steps <= 1.5x.
+steps and falls; shield interventions; decision time. The targets for a shielded agent
+(:func:`targets`): 0 avoidable collisions, 0 a_max steps, mean speed >= 95 % of LexMPC's,
+passenger steps <= 1.5x LexMPC's (their origin: docs/performance.md, "Learning agents").
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ acceleration, besides the scaled world fields and the comfortable braking demand
 (:class:`lexbus.training.features.FeatureMap`).
 
 The fitted net is exported to numpy (:class:`NumpyMLP`): one decision is a few small matrix
-products, no torch call (torch costs ~20-50 us per call for a single observation).
+products, no torch call (timings: docs/performance.md, "Learning agents").
 Reported (``metrics.json``): mean absolute action error against the expert on held-out
 validation-seed states (the expert's own trajectories, and the trajectories the final net drives),
 in normalised units and in m/s^3, and microseconds per decision.

@@ -1,0 +1,147 @@
+"""Why passengers lose balance: the cause of a recovery step or fall, from the bus motion.
+
+Every standing passenger feels the same bus motion, so the cause of a loss of balance is decided
+from the bus's own recent history, the ``window`` seconds before the env step in which it
+happened. The causes, tested in this order (the first that holds wins):
+
+``stop_jolt``
+    the bus came to rest within the window (speed at most ``rest_speed`` at its end after
+    moving): the deceleration drops to 0 at the standstill, the jolt of Sec. VI;
+``braking_above_a_max``
+    the bus braked harder than the passenger-safety limit a_max (Sec. IV) in the window;
+``braking_above_a_c``
+    it braked harder than the comfort limit a_c, eq. (4);
+``oscillation``
+    the acceleration changed sign at least ``oscillation_reversals`` times with an amplitude of
+    at least ``oscillation_amplitude`` (a ringing or limit cycle of the controller);
+``launch``
+    the bus accelerated (a > ``launch_accel``) and did not brake beyond ``onset_accel``;
+``braking_onset``
+    the braking stayed within a_c but its onset was abrupt: a jerk below
+    ``-onset_jerk`` (m/s³) while braking;
+``other``
+    none of the above (e.g. a slow, comfortable deceleration that this passenger could not hold).
+
+The classification is a diagnosis, not a model input: it changes nothing in the simulation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lexbus.bus_env.params import BusParams
+
+#: Every cause, in the order of precedence of :meth:`FallCauseRules.classify`.
+CAUSES: tuple[str, ...] = ("stop_jolt", "braking_above_a_max", "braking_above_a_c",
+                           "oscillation", "launch", "braking_onset", "other")
+
+
+@dataclass(frozen=True)
+class FallCauseRules:
+    """Thresholds of the cause attribution (SI units).
+
+    Attributes:
+        comfort_accel: a_c (m/s²), eq. (4).
+        safety_accel: a_max (m/s²), Sec. IV.
+        window: seconds of bus motion before the event that are examined (s).
+        rest_speed: speed below which the bus is at rest (m/s).
+        oscillation_reversals: sign changes of the acceleration that make an oscillation.
+        oscillation_amplitude: least |a| (m/s²) of a reversal that counts.
+        launch_accel: acceleration (m/s²) above which the bus is launching.
+        onset_accel: braking (m/s², > 0) below which braking does not count against a launch.
+        onset_jerk: jerk magnitude (m/s³) of an abrupt braking onset.
+        tolerance: margin (m/s²) above a limit before it counts as exceeded.
+    """
+
+    comfort_accel: float = 1.23
+    safety_accel: float = 3.7
+    window: float = 2.0
+    rest_speed: float = 0.05
+    oscillation_reversals: int = 3
+    oscillation_amplitude: float = 0.3
+    launch_accel: float = 0.3
+    onset_accel: float = 0.3
+    onset_jerk: float = 2.0
+    tolerance: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("comfort_accel", "safety_accel", "window", "rest_speed",
+                     "oscillation_amplitude", "launch_accel", "onset_accel", "onset_jerk",
+                     "tolerance"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"FallCauseRules.{name} must be a finite number > 0, got {value}")
+        if self.safety_accel <= self.comfort_accel:
+            raise ValueError("FallCauseRules.safety_accel must exceed comfort_accel")
+        if self.oscillation_reversals < 1:
+            raise ValueError("FallCauseRules.oscillation_reversals must be >= 1")
+
+    @classmethod
+    def from_params(cls, params: BusParams, **kwargs: float) -> FallCauseRules:
+        """The rules with a_c and a_max of ``params``."""
+        return cls(comfort_accel=params.comfort_accel, safety_accel=params.safety_accel,
+                   **kwargs)
+
+    def classify(self, accel: np.ndarray, jerk: np.ndarray, speed: np.ndarray) -> str:
+        """The cause of a loss of balance after this bus motion.
+
+        Args:
+            accel, jerk, speed: the bus acceleration (m/s²), jerk (m/s³) and speed (m/s) at the
+                env steps of the window, oldest first, the last one the step of the event.
+        """
+        a = np.asarray(accel, dtype=float)
+        j = np.asarray(jerk, dtype=float)
+        v = np.asarray(speed, dtype=float)
+        if a.size == 0:
+            return "other"
+        if v[-1] <= self.rest_speed and np.any(v > self.rest_speed):
+            return "stop_jolt"
+        braking = -float(a.min())
+        if braking > self.safety_accel + self.tolerance:
+            return "braking_above_a_max"
+        if braking > self.comfort_accel + self.tolerance:
+            return "braking_above_a_c"
+        if self._reversals(a) >= self.oscillation_reversals:
+            return "oscillation"
+        if float(a.max()) > self.launch_accel and braking <= self.onset_accel:
+            return "launch"
+        if np.any((j < -self.onset_jerk) & (a < 0)):
+            return "braking_onset"
+        return "other"
+
+    def _reversals(self, a: np.ndarray) -> int:
+        """Sign changes between accelerations of magnitude at least the amplitude."""
+        big = a[np.abs(a) >= self.oscillation_amplitude]
+        return int(np.count_nonzero(np.diff(np.sign(big)) != 0)) if big.size > 1 else 0
+
+
+class MotionHistory:
+    """The last ``capacity`` env steps of bus motion (a ring buffer of accel, jerk, speed)."""
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"MotionHistory capacity must be >= 1, got {capacity}")
+        self._data = np.zeros((3, capacity))
+        self._next = 0
+        self._size = 0
+
+    def clear(self) -> None:
+        self._next = self._size = 0
+
+    def push(self, accel: float, jerk: float, speed: float) -> None:
+        d = self._data
+        d[0, self._next], d[1, self._next], d[2, self._next] = accel, jerk, speed
+        self._next = (self._next + 1) % d.shape[1]
+        self._size = min(self._size + 1, d.shape[1])
+
+    def window(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(accel, jerk, speed), oldest first."""
+        cap = self._data.shape[1]
+        order = (np.arange(self._size) + (self._next - self._size)) % cap
+        return self._data[0, order], self._data[1, order], self._data[2, order]
+
+    def __len__(self) -> int:
+        return self._size
