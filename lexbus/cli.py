@@ -22,6 +22,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("lexbus.training.train", "train a PPO / SAC / TD3 agent, with or without the shield"),
     "identify": ("lexbus.evaluation.identify",
                  "actuator delay and offset from logs, eq. (12), Fig. 7"),
+    "study": ("lexbus.evaluation.study",
+              "emergency braking: which profile keeps more passengers standing (Sec. V)"),
     "bench": ("lexbus.evaluation.benchmark", "benchmark controllers x scenario suites (table, CSV, "
               "JSON, figures)"),
 }
