@@ -54,7 +54,7 @@ Three things make the paper's hierarchies fast (``python -m lexbus.evaluation.pe
   that pinned it), instead of one QP per level in its own null space. The run's result is
   checked as a whole (finite, fixed bands met, no task worse than when it started); if it
   fails, the tasks are solved one by one (single rank-one QPs, ``LexSettings(rank_one=False)``
-  for the general QP). DESIGN.md's "level k only chooses a_k, clipped to the interval that
+  for the general QP). docs/design.md's "level k only chooses a_k, clipped to the interval that
   admits a completion" is what this computes, without solving that interval's two LPs.
 * **Slack levels start with every slack pinned** (its row at its bound or s_i >= 0), so the
   first step is already the least-squares step of the violated rows.
@@ -69,13 +69,15 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
 import proxsuite
 
 from lexbus.controllers.active_set import solve_active_set, solve_rank_one, solve_rank_one_chain
+from lexbus.controllers.certificate import Blocks, CertificateSettings, certify, polish
+from lexbus.controllers.daqp_hierarchy import DaqpHierarchy, DaqpSettings
 
 _PQP = proxsuite.proxqp
 _INF = np.inf
@@ -110,9 +112,15 @@ class LexSettings:
     """Numerical settings of :class:`LexQP`.
 
     Attributes:
-        backend: QP solver of the levels: ``"active_set"`` (exact primal active set of
-            :mod:`lexbus.controllers.active_set`, warm-started with each level's previous working
-            set) or ``"proxsuite"`` (proxsuite's dense QP, bounded iterations, results checked).
+        backend: ``"active_set"`` (default: exact primal active set of
+            :mod:`lexbus.controllers.active_set` per level, warm-started with each level's
+            previous working set), ``"daqp"`` (the whole hierarchy in one DAQP call,
+            :mod:`lexbus.controllers.daqp_hierarchy`, polished and certified level by level by
+            :mod:`lexbus.controllers.certificate`; a result that is not certified is solved
+            again by the exact ``"active_set"`` path; not the default while its numpy
+            certificate costs more than the exact path, docs/performance.md) or
+            ``"proxsuite"`` (proxsuite's dense QP per level, bounded iterations, results
+            checked).
         eps_abs: proxsuite's absolute KKT accuracy.
         max_iter: proxsuite iteration bound per level (a level that runs out is checked and
             either accepted, if feasible and not worse, or rejected).
@@ -124,9 +132,11 @@ class LexSettings:
         rank_one: solve one-row equality tasks (the speed levels of the paper's LexPs) with
             the closed-form rank-one active set :func:`lexbus.controllers.active_set.solve_rank_one`
             (active-set backend only); False uses the general QP path for them as well.
+        daqp: DAQP's settings (``"daqp"`` backend).
+        certificate: tolerances of the polish and the optimality certificate (``"daqp"``).
     """
 
-    backend: Literal["active_set", "proxsuite"] = "active_set"
+    backend: Literal["active_set", "daqp", "proxsuite"] = "active_set"
     eps_abs: float = 1e-10
     max_iter: int = 200
     band: float = 1e-9
@@ -134,6 +144,26 @@ class LexSettings:
     skip_tol: float = 1e-12
     rank_tol: float = 1e-10
     rank_one: bool = True
+    daqp: DaqpSettings = field(default_factory=DaqpSettings)
+    certificate: CertificateSettings = field(default_factory=CertificateSettings)
+
+
+@dataclass
+class LexStats:
+    """Counts of the ``"daqp"`` backend's solves.
+
+    Attributes:
+        certified: solves whose DAQP result was certified optimal.
+        fallback: solves settled by the exact active-set path (certificate failed or DAQP
+            failed).
+        daqp_failed: of the fallbacks, those where DAQP returned no result at all.
+        nnls: levels whose multipliers needed the NNLS search.
+    """
+
+    certified: int = 0
+    fallback: int = 0
+    daqp_failed: int = 0
+    nnls: int = 0
 
 
 @dataclass
@@ -143,7 +173,7 @@ class LevelResult:
     name: str
     value: float
     vector: np.ndarray
-    solved_by: Literal["skip", "step", "qp", "rejected"]
+    solved_by: Literal["skip", "step", "qp", "rejected", "daqp"]
     iterations: int = 0
 
 
@@ -375,6 +405,18 @@ class LexQP:
         for level in self.levels:
             if level.matrix.shape[1] != n:
                 raise ValueError(f"Level {level.name!r} must have {n} columns")
+        if self.settings.backend not in ("daqp", "active_set", "proxsuite"):
+            raise ValueError(f"unknown backend {self.settings.backend!r}")
+        self.stats = LexStats()
+        self._exact: LexQP | None = None
+        if self.settings.backend == "daqp":
+            equality = [lv.kind == "equality" for lv in self.levels]
+            mats = [lv.matrix for lv in self.levels]
+            self._blocks = Blocks.build(self.E, self.C, mats, equality)
+            self._daqp = DaqpHierarchy(self.E, self.C, mats, equality, self.settings.daqp)
+            if self.E.shape[0]:
+                self._E_pinv = np.linalg.pinv(self.E)
+            return
         tol = self.settings.rank_tol
         # Hard equalities: particular solution via pseudo-inverse, free space Z0.
         self._E_pinv = np.linalg.pinv(self.E) if self.E.shape[0] else np.zeros((n, 0))
@@ -399,8 +441,6 @@ class LexQP:
                 self._step_pinv.append(None)
                 fixed = np.vstack([fixed, level.matrix])
         dims.append(Z.shape[1])
-        if self.settings.backend not in ("active_set", "proxsuite"):
-            raise ValueError(f"unknown backend {self.settings.backend!r}")
         self._qps: dict[int, _LevelQP | _ActiveSetLevelQP] = {}
         self._lead_rows: tuple[np.ndarray, np.ndarray, int] | None = None  # _best_start's
         # Runs of one-row equality tasks, solved as one chain (solve_rank_one_chain).
@@ -491,6 +531,11 @@ class LexQP:
         1.4 m/s^2 in acceleration). Controllers call this at every episode start, so that an
         episode replays alike whatever ran before it.
         """
+        if self.settings.backend == "daqp":
+            self._daqp.reset_warm_start()
+            if self._exact is not None:
+                self._exact.reset_warm_start()
+            return
         for chain in self._chains.values():
             chain.working_set = []
         for qp in self._qps.values():
@@ -520,7 +565,8 @@ class LexQP:
                 the hard level be skipped.
                 Several candidates, as the rows of a 2-D array: the solver starts from the
                 lexicographically least violating of them and its default point
-                (:meth:`_best_start`).
+                (:meth:`_best_start`). Also a callable returning either: the ``"daqp"``
+                backend needs no start and evaluates it only when the exact path is used.
             check: validate every vector's shape and values (False: the caller builds them
                 from this problem's own structure, as LexMPC and the shield do; only NaN is
                 then rejected, by one test over all of them).
@@ -571,6 +617,10 @@ class LexQP:
         t0: float,
     ) -> LexSolution:
         """:meth:`solve` after its input checks (vectors of the right shapes)."""
+        if self.settings.backend == "daqp":
+            return self._solve_daqp(e, lo_h, hi_h, level_data, initial_guess, t0)
+        if callable(initial_guess):
+            initial_guess = initial_guess()
         st = self.settings
         mC = self.C.shape[0]
         if e is None:
@@ -748,6 +798,85 @@ class LexQP:
             qp_solves=qp_solves,
             solve_time=time.perf_counter() - t0,
         )
+
+    def _exact_solver(self) -> LexQP:
+        """The exact active-set LexQP of the same hierarchy (built at its first use)."""
+        if self._exact is None:
+            exact = replace(self.settings, backend="active_set")
+            self._exact = LexQP(self.n, self.E, self.C, self.levels, exact)
+        return self._exact
+
+    def _solve_daqp(
+        self,
+        e: np.ndarray | None,
+        lo_h: np.ndarray | None,
+        hi_h: np.ndarray | None,
+        level_data: Sequence[tuple[np.ndarray, np.ndarray] | np.ndarray],
+        initial_guess: np.ndarray | None,
+        t0: float,
+    ) -> LexSolution:
+        """The ``"daqp"`` backend: DAQP's hierarchy, polished and certified; the exact path
+        when the certificate fails (:mod:`lexbus.controllers.certificate`)."""
+        mC = self.C.shape[0]
+        e = np.zeros(0) if e is None else e
+        lo_h = np.full(mC, -_INF) if lo_h is None else lo_h
+        hi_h = np.full(mC, _INF) if hi_h is None else hi_h
+        lows, highs = [e, lo_h], [e, hi_h]
+        for level, data in zip(self.levels, level_data, strict=True):
+            if level.kind == "inequality":
+                lows.append(data[0])
+                highs.append(data[1])
+            else:
+                lows.append(data)
+                highs.append(data)
+        lower, upper = np.concatenate(lows), np.concatenate(highs)
+        if np.isnan(lower).any() or np.isnan(upper).any():
+            raise ValueError("eq_rhs, ineq_lower, ineq_upper and level data must be free of NaN")
+        p = self.E.shape[0]
+        if p and np.max(np.abs(self.E @ (self._E_pinv @ e) - e), initial=0.0) > 1e-8 * (
+            1 + np.max(np.abs(e))
+        ):
+            raise ValueError("hard equality constraints are inconsistent")
+        if initial_guess is not None and not callable(initial_guess):
+            guess = np.asarray(initial_guess, float)
+            if not (guess.shape == (self.n,) or (guess.ndim == 2 and guess.shape[1] == self.n)) \
+                    or not np.all(np.isfinite(guess)):
+                raise ValueError(f"initial_guess must be a finite vector of length {self.n} "
+                                 "or rows of candidates")
+        res = self._daqp.solve(lower, upper)
+        stats = self.stats
+        if res.z is not None:
+            cs = self.settings.certificate
+            z = polish(self._blocks, res.z, lower, upper, res.relaxed, cs)
+            if z is not None:
+                cert = certify(self._blocks, z, lower, upper, res.relaxed, cs)
+                stats.nnls += cert.nnls
+                if cert.ok:
+                    stats.certified += 1
+                    return self._daqp_solution(z, cert.values, cert.violations, res.relaxed,
+                                               lo_h, hi_h, res.iterations, t0)
+        else:
+            stats.daqp_failed += 1
+        stats.fallback += 1
+        if callable(initial_guess):
+            initial_guess = initial_guess()
+        sol = self._exact_solver()._solve(e, lo_h, hi_h, level_data, initial_guess, t0)
+        sol.solve_time = time.perf_counter() - t0
+        return sol
+
+    def _daqp_solution(self, z: np.ndarray, values: list[float], viols: list[np.ndarray],
+                       relaxed: bool, lo_h: np.ndarray, hi_h: np.ndarray, iterations: int,
+                       t0: float) -> LexSolution:
+        """A certified DAQP result as a :class:`LexSolution`."""
+        skip = 1 if relaxed and self.C.shape[0] else 0
+        hard_violation = _violation(self.C @ z, lo_h, hi_h) if self.C.shape[0] else np.zeros(0)
+        status = ("infeasible" if np.max(hard_violation, initial=0.0) > self.settings.accept_tol
+                  else "optimal")
+        results = [LevelResult(level.name, values[i + skip], viols[i + skip], "daqp",
+                               iterations)
+                   for i, level in enumerate(self.levels)]
+        return LexSolution(z=z, status=status, hard_violation=hard_violation, levels=results,
+                           qp_solves=1, solve_time=time.perf_counter() - t0)
 
     def _best_start(
         self,

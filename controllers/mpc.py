@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -193,12 +194,17 @@ class _Formulation:
             else:
                 k = self._speed_index[level.name]
                 data.append(targets[k - 1 : k])
-        starts = stop_profiles(self.motion.intervals, v0, a0, self.stop_decels, x_obs)
-        if starts:  # candidate starts for the slack levels; the solver keeps the best
-            guess = np.vstack(([guess] if guess is not None else []) + starts)
+        def candidates() -> np.ndarray | None:
+            # candidate starts for the slack levels of the exact path; the solver keeps the
+            # best (the DAQP backend needs none and calls this only when it falls back)
+            starts = stop_profiles(self.motion.intervals, v0, a0, self.stop_decels, x_obs)
+            if starts:
+                return np.vstack(([guess] if guess is not None else []) + starts)
+            return guess
+
         # The vectors are built here from this formulation's own structure: the solver's
         # shape checks are skipped (it still rejects NaN).
-        return self.solver.solve(e, np.concatenate(lo), np.concatenate(hi), data, guess,
+        return self.solver.solve(e, np.concatenate(lo), np.concatenate(hi), data, candidates,
                                  check=False)
 
     def to_plan(
@@ -289,11 +295,16 @@ class LexMPC(ClosedLoopMPC):
         self.policy = policy
         self.params = params or BusParams()
         self.settings = settings or LexSettings()
-        self._formulations: dict[tuple, _Formulation] = {}
+        self._formulations: OrderedDict[tuple, _Formulation] = OrderedDict()
         self._init_closed_loop(env, lead_brake_decel, gap, stop_margin, replan_tolerance,
                                compensation)
 
     _env_hint = "LexMPC(policy, env=env)"
+    #: Formulations kept (an LRU cache keyed by policy and grid, i.e. the first interval):
+    #: each holds its matrices, its DAQP models and the exact path's structures (~100 kB);
+    #: a closed loop visits 1 / dt first intervals per policy, so 64 covers dt >= 0.05 s
+    #: with both of by_kind's policies.
+    max_formulations: int = 64
 
     def _plan_policy(self, obstacle_is_person: bool) -> str:
         if self.policy == "by_kind":
@@ -318,6 +329,10 @@ class LexMPC(ClosedLoopMPC):
                 self.speed_levels,
             )
             self._formulations[key] = f
+            if len(self._formulations) > self.max_formulations:
+                self._formulations.popitem(last=False)  # least recently used
+        else:
+            self._formulations.move_to_end(key)
         return f
 
     def plan(

@@ -157,9 +157,10 @@ def run_mpc_benchmark(n_states: int = 1000, n_cvxpy: int = 100, seed: int = 0,
 
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats!r}")
+    rows_lex = run_lex_vs_daqp(n_states * repeats, seed, progress)
     runs = [random_states(n_states, seed + r) for r in range(repeats)]
     states = runs[0]
-    rows: list[dict[str, Any]] = []
+    rows: list[dict[str, Any]] = list(rows_lex)
     ours: dict[str, tuple[np.ndarray, list[np.ndarray]]] = {}
     makers: list[tuple[str, Any]] = [("strict", lambda: LexMPC("strict")),
                                      ("at_all_cost", lambda: LexMPC("at_all_cost")),
@@ -220,4 +221,124 @@ def run_mpc_benchmark(n_states: int = 1000, n_cvxpy: int = 100, seed: int = 0,
             print(f"  cvxpy  {name:12s} median {np.median(ms):8.3f} ms  "
                   f"p99 {np.percentile(ms, 99):8.3f} ms  -> lexbus {row['speedup_vs_cvxpy']:6.1f}x "
                   f"faster{paper}; max |a diff| {diff:.1e} m/s^2; cvxpy failed {failed}/{len(sub)}")
+    return rows
+
+
+class BareDaqpLex:
+    """A LexP of ``LexMPC(policy)`` (paper grid) as one bare DAQP hierarchy: the stacked
+    bounds as one affine map of (1, v0, a0, v_des, x_obs), ``update`` and ``solve``; no
+    polish, no certificate, no plan (the floor a plan() on DAQP can reach)."""
+
+    def __init__(self, mpc: Any) -> None:
+        import daqp
+
+        f = mpc._formulation(mpc.policy, interval_grid(mpc.params.T, mpc.params.N))
+        solver = f.solver
+        captured: list[tuple[np.ndarray, np.ndarray]] = []
+        original = solver._solve_daqp
+
+        def spy(e, lo_h, hi_h, data, guess, t0):  # type: ignore[no-untyped-def]
+            lows, highs = [e, lo_h], [e, hi_h]
+            for level, d in zip(solver.levels, data, strict=True):
+                lows.append(d[0] if level.kind == "inequality" else d)
+                highs.append(d[1] if level.kind == "inequality" else d)
+            captured.append((np.concatenate(lows), np.concatenate(highs)))
+            return original(e, lo_h, hi_h, data, guess, t0)
+
+        solver._solve_daqp = spy
+        base = np.array([5.0, -0.5, 11.11, 40.0])
+        probes = [base] + [base + np.eye(4)[i] for i in range(4)]
+        for v0, a0, vdes, x in probes:
+            mpc.plan(float(v0), float(a0), float(vdes), float(x))
+        del solver._solve_daqp
+        (lo0, hi0), diffs = captured[0], captured[1:]
+
+        def affine(vec0: np.ndarray, i: int) -> np.ndarray:
+            fin = np.isfinite(vec0)
+            cols = [np.where(fin, vec0, 0.0)]
+            for lo_d, hi_d in diffs:
+                d = (lo_d if i == 0 else hi_d) - vec0
+                cols.append(np.where(fin, d, 0.0))
+            M = np.column_stack(cols)
+            M[:, 0] -= M[:, 1:] @ base
+            return M
+
+        self.L, self.U = affine(lo0, 0), affine(hi0, 1)
+        self.lo_inf = np.where(np.isfinite(lo0), 0.0, -1e30)
+        self.hi_inf = np.where(np.isfinite(hi0), 0.0, 1e30)
+        hier = solver._daqp._hard
+        self.model = daqp.Model()
+        n = solver.n
+        self.model.setup(np.eye(n), np.zeros(n), hier.A, np.minimum(hi0, 1e30),
+                         np.maximum(lo0, -1e30), hier.sense.copy(), hier.break_points)
+        self.model.settings = {"rho_soft": hier.settings.rho_soft}
+        rho = np.full(hier.m, hier.settings.rho_soft)
+        self.model.soft_weights(rho_l=rho, rho_u=rho)
+        self.model.update(bupper=np.minimum(hi0, 1e30), blower=np.maximum(lo0, -1e30),
+                          sense=hier.sense.copy())
+
+    def plan(self, speed: float, accel: float, desired_speed: float,
+             obstacle: float) -> np.ndarray:
+        """Accelerations a_1..a_{N-1} of DAQP's hierarchy (uncertified)."""
+        x = np.array([1.0, speed, accel, desired_speed, obstacle])
+        self.model.update(bupper=self.U @ x + self.hi_inf, blower=self.L @ x + self.lo_inf)
+        return self.model.solve()[0]
+
+
+def run_lex_vs_daqp(n_states: int = 3000, seed: int = 0,
+                    progress: bool = True) -> list[dict[str, Any]]:
+    """``LexMPC(policy).plan()`` for (3), (8), (10) on the default exact backend and on the
+    certified DAQP backend, against the bare DAQP hierarchy of the same problem
+    (:class:`BareDaqpLex`), interleaved state by state in one run; one row each with the
+    medians / p99s and the ratios (targets: plan() median <= 1.5x the bare median, plan() p99
+    <= 5x its own median)."""
+    from lexbus.controllers.lexqp import LexSettings
+    from lexbus.controllers.mpc import LexMPC
+
+    states = random_states(n_states, seed)
+    rows: list[dict[str, Any]] = []
+    policies = {"comfort": "(3)", "at_all_cost": "(8)", "strict": "(10)"}
+    daqp_settings = LexSettings(backend="daqp")
+    exact = {p: LexMPC(p) for p in policies}
+    ctrls = {p: LexMPC(p, settings=daqp_settings) for p in policies}
+    bares = {p: BareDaqpLex(LexMPC(p, settings=daqp_settings)) for p in policies}
+    times: dict[str, list[list[float]]] = {p: [[], [], []] for p in policies}
+    worst = dict.fromkeys(policies, 0.0)
+    for s in states:
+        for p in policies:
+            t0 = time.perf_counter()
+            plan = ctrls[p].plan(s.speed, s.accel, s.desired_speed, s.obstacle)
+            t1 = time.perf_counter()
+            a = bares[p].plan(s.speed, s.accel, s.desired_speed, s.obstacle)
+            t2 = time.perf_counter()
+            exact[p].plan(s.speed, s.accel, s.desired_speed, s.obstacle)
+            t3 = time.perf_counter()
+            times[p][0].append(t1 - t0)
+            times[p][1].append(t2 - t1)
+            times[p][2].append(t3 - t2)
+            worst[p] = max(worst[p], float(np.max(np.abs(a - plan.accel[1:-1]))))
+    for p, eq in policies.items():
+        ours, bare, ex = (np.array(t) * 1e3 for t in times[p])
+        stats = [f.solver.stats for f in ctrls[p]._formulations.values()]
+        row = {"formulation": p, "equation": eq, "implementation": "lexbus daqp vs bare daqp",
+               "calls": len(ours), "median_ms": float(np.median(ours)),
+               "p99_ms": float(np.percentile(ours, 99)), "max_ms": float(ours.max()),
+               "exact_median_ms": float(np.median(ex)),
+               "exact_p99_ms": float(np.percentile(ex, 99)),
+               "bare_median_ms": float(np.median(bare)),
+               "bare_p99_ms": float(np.percentile(bare, 99)),
+               "median_over_bare": float(np.median(ours) / np.median(bare)),
+               "p99_over_median": float(np.percentile(ours, 99) / np.median(ours)),
+               "bare_max_accel_difference": worst[p],
+               "certified": sum(st.certified for st in stats),
+               "fallback": sum(st.fallback for st in stats)}
+        rows.append(row)
+        if progress:
+            print(f"  LexP {eq:5s} exact plan() median {row['exact_median_ms']:.3f} ms p99 "
+                  f"{row['exact_p99_ms']:.3f} ms | daqp plan() median {row['median_ms']:.3f} ms"
+                  f" p99 {row['p99_ms']:.3f} ms | bare DAQP median {row['bare_median_ms']:.3f} ms "
+                  f"p99 {row['bare_p99_ms']:.3f} ms | median/bare {row['median_over_bare']:.2f}"
+                  f" (target 1.5), p99/median {row['p99_over_median']:.2f} (target 5) | "
+                  f"certified {row['certified']} fallback {row['fallback']} | bare DAQP off by "
+                  f"up to {worst[p]:.1e} m/s^2")
     return rows

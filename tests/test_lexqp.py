@@ -21,6 +21,8 @@ from lexbus.controllers.lexqp import Level, LexQP, LexSettings, LexSolution
 
 INF = np.inf
 SEEDS = st.integers(min_value=0, max_value=2**32 - 1)
+#: The exact active-set path, for tests of its own bookkeeping (skipped levels, QP counts).
+AS = LexSettings(backend="active_set")
 TOL = 1e-8  # absolute accuracy expected from the exact active-set backend on these examples
 
 
@@ -73,7 +75,7 @@ def test_conflicting_pair_of_equality_tasks() -> None:
     # "one" -> x = 1, second residual 1 - 2 = -1, value 1.
     levels = [eq("one", [[1.0]]), eq("two", [[1.0]])]
     data = [arr(1.0), arr(2.0)]
-    sol = LexQP(1, levels=levels).solve(level_data=data)
+    sol = LexQP(1, levels=levels, settings=AS).solve(level_data=data)
     assert sol.status == "optimal"
     np.testing.assert_allclose(sol.z, [1.0], atol=1e-12)
     assert sol.value("one") == pytest.approx(0.0, abs=1e-20)
@@ -111,7 +113,7 @@ def test_hard_inequality_forces_the_qp_path() -> None:
     # Level 2: x2 = 3 -> x2 as large as possible: 0.5, x1 = 1.5, residual -2.5, value 6.25.
     levels = [eq("sum", [[1.0, 1.0]]), eq("x2", [[0.0, 1.0]])]
     data = [arr(2.0), arr(3.0)]
-    qp = LexQP(2, ineq_matrix=[[0.0, 1.0]], levels=levels)
+    qp = LexQP(2, ineq_matrix=[[0.0, 1.0]], levels=levels, settings=AS)
     sol = qp.solve(ineq_lower=arr(-INF), ineq_upper=arr(0.5), level_data=data)
     assert sol.status == "optimal"
     np.testing.assert_allclose(sol.z, [1.5, 0.5], atol=TOL)
@@ -127,7 +129,7 @@ def test_hard_equalities_are_eliminated() -> None:
     levels = [eq("x1", [[1.0, 0.0, 0.0]]), eq("diff", [[0.0, 1.0, -1.0]]),
               eq("x3", [[0.0, 0.0, 1.0]])]
     data = [arr(2.0), arr(1.0), arr(5.0)]
-    qp = LexQP(3, eq_matrix=[[1.0, 1.0, 1.0]], levels=levels)
+    qp = LexQP(3, eq_matrix=[[1.0, 1.0, 1.0]], levels=levels, settings=AS)
     sol = qp.solve(eq_rhs=arr(3.0), level_data=data)
     np.testing.assert_allclose(sol.z, [2.0, 1.0, 0.0], atol=1e-12)
     assert sol.value("x3") == pytest.approx(25.0, abs=1e-10)
@@ -314,10 +316,10 @@ def greedy_cumsum_chain(n: int, target: float, bound: float) -> np.ndarray:
     [(8, 3.0, 1.0), (8, 2.5, 1.0), (12, -4.3, 0.7), (24, 5.0, 1.0), (24, 1.23, 0.41)],
 )
 def test_chain_of_one_row_tasks_shrinking_to_a_point(n: int, target: float, bound: float) -> None:
-    # The degenerate case of DESIGN.md: levels v_k = target (k = 1..n-1), hard |x_j| <= bound
-    # and v_n = 0. After a few levels the feasible set is a single point (e.g. n = 8,
-    # target 3: x = (1, 1, 1, 0, 0, -1, -1, -1), values 4, 1, 0, 0, 0, 1, 4), and the
-    # remaining levels must still be exact.
+    # The degenerate case of docs/design.md, "Equality chains": levels v_k = target
+    # (k = 1..n-1), hard |x_j| <= bound and v_n = 0. After a few levels the feasible set is a
+    # single point (e.g. n = 8, target 3: x = (1, 1, 1, 0, 0, -1, -1, -1), values 4, 1, 0, 0,
+    # 0, 1, 4), and the remaining levels must still be exact.
     L = np.tril(np.ones((n, n)))  # row k: v_k = x_1 + ... + x_k
     levels = [eq(f"v{k + 1}", L[k]) for k in range(n - 1)]
     data = [arr(target)] * (n - 1)
@@ -353,7 +355,7 @@ def test_level_already_satisfied_is_skipped() -> None:
     # From z = 0: x1 <= 1 (inequality) and x1 + x2 = 0 (equality) already hold: no QP at all.
     levels = [ineq("le", [[1.0, 0.0]]), eq("zero", [[1.0, 1.0]])]
     data = [(arr(-INF), arr(1.0)), arr(0.0)]
-    sol = LexQP(2, levels=levels).solve(level_data=data)
+    sol = LexQP(2, levels=levels, settings=AS).solve(level_data=data)
     assert [lv.solved_by for lv in sol.levels] == ["skip", "skip"]
     assert sol.qp_solves == 0
     np.testing.assert_array_equal(sol.z, [0.0, 0.0])
@@ -362,7 +364,7 @@ def test_level_already_satisfied_is_skipped() -> None:
 
 def test_level_satisfied_at_a_feasible_initial_guess_is_skipped() -> None:
     # Hard 0 <= x <= 2, level x = 1.5; the initial guess 1.5 is feasible and optimal already.
-    qp = LexQP(1, ineq_matrix=[[1.0]], levels=[eq("x", [[1.0]])])
+    qp = LexQP(1, ineq_matrix=[[1.0]], levels=[eq("x", [[1.0]])], settings=AS)
     sol = qp.solve(None, arr(0.0), arr(2.0), [arr(1.5)], initial_guess=arr(1.5))
     assert sol.qp_solves == 0
     assert sol.levels[0].solved_by == "skip"
@@ -374,7 +376,7 @@ def test_level_with_no_remaining_freedom_is_skipped() -> None:
     # (x2 >= 5 inequality, violation 3, value 9) have no freedom: skipped, values reported.
     levels = [eq("both", np.eye(2)), eq("sum", [[1.0, 1.0]]), ineq("x2", [[0.0, 1.0]])]
     data = [arr(1.0, 2.0), arr(0.0), (arr(5.0), arr(INF))]
-    sol = LexQP(2, levels=levels).solve(level_data=data)
+    sol = LexQP(2, levels=levels, settings=AS).solve(level_data=data)
     np.testing.assert_allclose(sol.z, [1.0, 2.0], atol=1e-12)
     assert [lv.solved_by for lv in sol.levels][1:] == ["skip", "skip"]
     assert sol.value("sum") == pytest.approx(9.0, abs=1e-10)
@@ -385,7 +387,8 @@ def test_no_freedom_from_the_hard_equalities() -> None:
     # E = I fixes z = (1, -1): every level is skipped with its residual.
     levels = [eq("a", [[1.0, 1.0]]), ineq("b", [[1.0, 0.0]])]
     data = [arr(3.0), (arr(-INF), arr(0.0))]
-    sol = LexQP(2, eq_matrix=np.eye(2), levels=levels).solve(arr(1.0, -1.0), level_data=data)
+    sol = LexQP(2, eq_matrix=np.eye(2), levels=levels, settings=AS).solve(arr(1.0, -1.0),
+                                                                          level_data=data)
     np.testing.assert_allclose(sol.z, [1.0, -1.0], atol=1e-12)
     assert [lv.solved_by for lv in sol.levels] == ["skip", "skip"]
     assert sol.value("a") == pytest.approx(9.0, abs=1e-10)

@@ -47,12 +47,12 @@ def _check_hard_constraints(plan, params: BusParams, accel_limit: float | None) 
 # ------------------------------------------------------------------ reference plans
 @pytest.mark.parametrize("case", _reference_cases(), ids=lambda c: c["id"])
 def test_matches_independent_reference(case: dict, planners: dict[str, LexMPC]) -> None:
-    """Every acceleration within 1e-6 m/s^2 of the reference solver (issue asks for 1e-3)."""
+    """Every acceleration within 1e-7 m/s^2 of the reference solver (issue asks for 1e-3)."""
     inp = case["inputs"]
     plan = planners[POLICY_OF_PROBLEM[inp["problem"]]].plan(
         inp["v0"], inp["a0"], inp["vdes"], inp["x_obs"])
     assert plan.status == "optimal"
-    np.testing.assert_allclose(plan.accel[1:], case["a"], atol=1e-6)
+    np.testing.assert_allclose(plan.accel[1:], case["a"], atol=1e-7)
     np.testing.assert_allclose(plan.speed[1:], case["v"], atol=1e-6)
     np.testing.assert_allclose(plan.position[1:], case["x"], atol=1e-5)
     np.testing.assert_allclose(plan.mid_speed, case["v_mid"], atol=1e-6)
@@ -98,7 +98,7 @@ def test_fig5_holds_safety_limit_and_cannot_avoid(planners) -> None:
     np.testing.assert_allclose(plan.accel[1:4], -P.safety_accel, atol=1e-8)
     assert np.all(np.abs(plan.accel) <= P.safety_accel + 1e-8)
     assert not plan.collision_free and plan.collision_slack.max() > 2.0
-    # passes 20 m at about 3.9 m/s (DESIGN.md): speed when crossing x = 20 m
+    # passes 20 m at about 3.9 m/s (docs/design.md, "Worked values"): speed when crossing x = 20 m
     t = np.linspace(0, 4, 4001)
     x = np.array([_position_at(plan, ti) for ti in t])
     v = np.gradient(x, t)
@@ -196,3 +196,74 @@ def test_interval_grid_keeps_horizon_on_the_absolute_grid() -> None:
     assert np.allclose(interval_grid(1.0, 12), np.ones(12))
     g = interval_grid(1.0, 12, 0.3)
     assert g[0] == pytest.approx(0.3) and len(g) == 13 and g.sum() == pytest.approx(12.3)
+
+
+# ------------------------------------------------------------------ DAQP backend vs exact path
+def _lex_worse(a: list[float], b: list[float], tol: float = 1e-6) -> bool:
+    for x, y in zip(a, b, strict=True):
+        t = tol * (1.0 + abs(y))
+        if x > y + t:
+            return True
+        if x < y - t:
+            return False
+    return False
+
+
+@pytest.fixture(scope="module")
+def exact_planners() -> dict[str, LexMPC]:
+    from lexbus.controllers.lexqp import LexSettings
+
+    return {p: LexMPC(p, settings=LexSettings(backend="active_set"))
+            for p in ("comfort", "at_all_cost", "strict")}
+
+
+@pytest.fixture(scope="module")
+def daqp_planners() -> dict[str, LexMPC]:
+    from lexbus.controllers.lexqp import LexSettings
+
+    return {p: LexMPC(p, settings=LexSettings(backend="daqp"))
+            for p in ("comfort", "at_all_cost", "strict")}
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                 HealthCheck.function_scoped_fixture])
+@given(policy=st.sampled_from(["comfort", "at_all_cost", "strict"]),
+       v0=st.floats(0.0, 11.11), a0=st.floats(-3.0, 1.0),
+       obstacle=st.one_of(st.none(), st.just(0.0), st.floats(0.0, 90.0)),
+       first=st.sampled_from([None, 0.3, 0.7]))
+def test_daqp_plan_never_lexicographically_worse_than_exact(
+        daqp_planners, exact_planners, policy, v0, a0, obstacle, first) -> None:
+    """Certified DAQP plans (or their exact fallback) match the exact in-house solver's
+    level values lexicographically, feasible or not (obstacles at 0 m included)."""
+    fast = daqp_planners[policy].plan(v0, a0, 11.11, obstacle, first_interval=first)
+    exact = exact_planners[policy].plan(v0, a0, 11.11, obstacle, first_interval=first)
+    assert fast.status == exact.status
+    assert not _lex_worse(list(fast.levels.values()), list(exact.levels.values()))
+    assert np.max(np.abs(fast.accel - exact.accel)) <= 1e-4
+
+
+def test_daqp_stats_count_every_plan() -> None:
+    from lexbus.controllers.lexqp import LexSettings
+
+    mpc = LexMPC("strict", settings=LexSettings(backend="daqp"))
+    for obstacle in (None, 20.0, 40.0, 0.0):
+        mpc.plan(11.11, 0.0, 11.11, obstacle)
+    stats = [f.solver.stats for f in mpc._formulations.values()]
+    assert sum(s.certified + s.fallback for s in stats) == 4
+    assert sum(s.certified for s in stats) >= 3
+
+
+def test_formulation_cache_is_bounded_on_random_first_intervals() -> None:
+    """A long run over random first intervals keeps at most ``max_formulations`` grids."""
+    mpc = LexMPC("by_kind")
+    mpc.max_formulations = 8
+    rng = np.random.default_rng(0)
+    for i in range(300):
+        mpc.plan(rng.uniform(0, 11.11), rng.uniform(-2, 0.5), 11.11, rng.uniform(5, 90),
+                 obstacle_is_person=bool(i % 2), first_interval=float(rng.uniform(0.01, 1.0)))
+        assert len(mpc._formulations) <= 8
+    # the most recent grid is kept and reused
+    key = next(reversed(mpc._formulations))
+    before = mpc._formulations[key]
+    mpc.plan(5.0, 0.0, 11.11, 30.0, obstacle_is_person=True, first_interval=key[2])
+    assert mpc._formulations[key] is before

@@ -2,9 +2,9 @@
 
 :func:`solve_rank_one` (one task, (c^T y + r0)^2 over a polyhedron) is compared with the general
 :func:`solve_active_set` on random problems, and :func:`solve_rank_one_chain` (a lexicographic
-run of such tasks) with an independent characterisation (DESIGN.md, Sec. 1): task j's optimum
-is c_j^T y = clip(-r_j, [lo_j, hi_j]) where [lo_j, hi_j] is the range of c_j^T y over the
-constraints with the tasks above fixed -- two LPs, solved by HiGHS (scipy.optimize.linprog).
+run of such tasks) with an independent characterisation (docs/design.md, "Speed levels"): task
+j's optimum is c_j^T y = clip(-r_j, [lo_j, hi_j]) where [lo_j, hi_j] is the range of c_j^T y over
+the constraints with the tasks above fixed -- two LPs, solved by HiGHS (scipy.optimize.linprog).
 """
 
 from __future__ import annotations

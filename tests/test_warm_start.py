@@ -2,7 +2,7 @@
 
 The plans must not depend on the start: with and without the candidate starts, and with the
 rank-one chain or the general QP path, LexMPC returns the same plan. The speed levels are also
-checked against the characterisation of DESIGN.md, Sec. 1 with an independent LP solver
+checked against the characterisation of docs/design.md, "Speed levels" with an independent LP solver
 (HiGHS through scipy): a_k = clip(target_k, [lo_k, hi_k]), [lo_k, hi_k] the accelerations a_k
 that still admit a feasible completion once a_1..a_{k-1} are fixed.
 """
