@@ -25,15 +25,18 @@ from typing import Any
 import numpy as np
 
 from lexbus.bus_env.params import BusParams
+from lexbus.controllers.policy import SB3Policy
 
 #: Length (m) assumed for a lead vehicle, whose rear the observation gives (a car).
 LEAD_VEHICLE_LENGTH = 4.5
 
 
-class AccelerationTracker:
+class AccelerationTracker(SB3Policy):
     """Observation decoding and acceleration -> normalised jerk, shared by the baselines.
 
-    Subclasses implement :meth:`desired_accel` (m/s^2) from a ``field(name)`` reader.
+    Subclasses implement :meth:`desired_accel` (m/s^2) from a ``field(name)`` reader; the jerk
+    (m/s^3) that reaches it one control period later, within the physical jerk limit, is the
+    action (``predict``: :class:`lexbus.controllers.policy.SB3Policy`).
     """
 
     def __init__(self, env: Any, params: BusParams | None = None) -> None:
@@ -52,12 +55,10 @@ class AccelerationTracker:
         self.max_traction = float(limits.max_traction_accel) if limits is not None else 1.5
 
     def desired_accel(self, field: Any) -> float:
+        """The acceleration (m/s^2) to reach, from ``field(name)`` (observation fields by name)."""
         raise NotImplementedError
 
-    def reset(self) -> None:
-        """Nothing to forget (the baselines are memoryless)."""
-
-    def _action(self, obs: np.ndarray) -> np.ndarray:
+    def _act(self, obs: np.ndarray) -> np.ndarray:
         index = self._index
 
         def field(name: str) -> float:
@@ -67,19 +68,6 @@ class AccelerationTracker:
         jerk = (target - field("accel")) / self.dt
         jerk = min(max(jerk, -self.max_jerk), self.max_jerk)
         return np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)], dtype=np.float32)
-
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: Any = None,
-        episode_start: Sequence[bool] | np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, Any]:
-        """stable-baselines3's policy signature: observation(s) -> normalised jerk action(s)."""
-        obs = np.asarray(observation, dtype=float)
-        if obs.ndim == 2:
-            return np.stack([self._action(o) for o in obs]), state
-        return self._action(obs), state
 
 
 def _front(field: Any) -> tuple[float, float, float, bool] | None:
@@ -97,6 +85,16 @@ def _front(field: Any) -> tuple[float, float, float, bool] | None:
         if best is None or d < best[0]:
             best = (d, 0.0, 0.0, True)
     return best
+
+
+def _check_finite(params: Any, names: Sequence[str], positive: bool) -> None:
+    """ValueError naming the first of the fields ``names`` of ``params`` that is not finite and
+    > 0 (``positive``) or >= 0."""
+    for name in names:
+        value = getattr(params, name)
+        if not (math.isfinite(value) and (value > 0 if positive else value >= 0)):
+            raise ValueError(f"{type(params).__name__}.{name} must be finite and "
+                             f"{'>' if positive else '>='} 0, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -120,14 +118,8 @@ class IDMParameters:
     delta: float = 4.0
 
     def __post_init__(self) -> None:
-        for name in ("max_accel", "comfort_decel", "time_headway", "delta"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"IDMParameters.{name} must be finite and > 0, got {value!r}")
-        for name in ("jam_distance", "stop_line_distance"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"IDMParameters.{name} must be finite and >= 0, got {value!r}")
+        _check_finite(self, ("max_accel", "comfort_decel", "time_headway", "delta"), True)
+        _check_finite(self, ("jam_distance", "stop_line_distance"), False)
 
 
 class IDMPolicy(AccelerationTracker):
@@ -204,13 +196,9 @@ class TTCParameters:
     min_gap: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("cruise_gain", "cruise_accel", "stop_trigger", "warning_ttc",
-                     "warning_decel", "emergency_ttc", "min_gap"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"TTCParameters.{name} must be finite and > 0, got {value!r}")
-        if not (math.isfinite(self.stop_margin) and self.stop_margin >= 0):
-            raise ValueError(f"TTCParameters.stop_margin must be >= 0, got {self.stop_margin!r}")
+        _check_finite(self, ("cruise_gain", "cruise_accel", "stop_trigger", "warning_ttc",
+                             "warning_decel", "emergency_ttc", "min_gap"), True)
+        _check_finite(self, ("stop_margin",), False)
         if self.emergency_ttc > self.warning_ttc:
             raise ValueError("TTCParameters.emergency_ttc must be <= warning_ttc")
 
@@ -256,8 +244,14 @@ class TTCBrakePolicy(AccelerationTracker):
         return accel
 
 
-class RandomPolicy:
-    """Uniformly random normalised jerk, reseeded per episode for reproducible benchmarks."""
+class RandomPolicy(SB3Policy):
+    """Uniformly random normalised jerk, reseeded per episode for reproducible benchmarks.
+
+    One uniform action per observation, drawn in order. ``episode_start`` does not reseed the
+    stream: the caller starts each episode's stream with ``reset(seed)``.
+    """
+
+    resets_on_episode_start = False
 
     def __init__(self, seed: int = 0) -> None:
         self.rng = np.random.default_rng(seed)
@@ -266,14 +260,5 @@ class RandomPolicy:
         """Start a new episode's action stream (``seed`` makes it reproducible)."""
         self.rng = np.random.default_rng(seed)
 
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: Any = None,
-        episode_start: Sequence[bool] | np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, Any]:
-        """stable-baselines3's policy signature: one uniform action per observation."""
-        obs = np.asarray(observation)
-        shape = (obs.shape[0], 1) if obs.ndim == 2 else (1,)
-        return self.rng.uniform(-1.0, 1.0, size=shape).astype(np.float32), state
+    def _act(self, obs: np.ndarray) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, size=(1,)).astype(np.float32)

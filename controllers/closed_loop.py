@@ -18,7 +18,7 @@ can surprise the plan; ``gap`` metres are kept to it in addition (:meth:`obstacl
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,6 +33,7 @@ from lexbus.controllers.compensation import (
 from lexbus.controllers.curvature import add_curve_limits
 from lexbus.controllers.motion import interval_grid, time_to_grid_point
 from lexbus.controllers.plan import Plan
+from lexbus.controllers.policy import SB3Policy
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,37 @@ def creep_guard(action: np.ndarray, speed: float, accel: float, plan: Plan, offs
     return action
 
 
+def plan_following_action(
+    obs: np.ndarray,
+    predictor: ActuatorPredictor | None,
+    decide: Callable[[np.ndarray], tuple[Plan, float]],
+    jerk_action: Callable[[Plan, float, float], np.ndarray],
+    speed: float,
+    accel: float,
+    dt: float,
+    action_scale: float,
+) -> np.ndarray:
+    """The normalised jerk action of a controller that follows plans, for one observation.
+
+    ``decide(obs)`` gives the plan to follow and the offset (s) into it of the current instant;
+    ``jerk_action(plan, accel, offset)`` the action that brings the acceleration ``accel``
+    (m/s^2) onto the plan one control period ``dt`` (s) later. Without actuator compensation
+    the plan is made from ``obs``, the jerk starts from the measured ``accel`` and
+    :func:`creep_guard` brings a creeping bus (``speed`` m/s) to rest. With it (Sec. VI) the
+    plan is made, and followed, from the observation ``predictor`` predicts ``delay`` s ahead,
+    and the jerk starts from the command that makes the delayed acceleration follow it
+    (:mod:`lexbus.controllers.compensation`).
+    """
+    if predictor is None:
+        plan, offset = decide(obs)
+        action = jerk_action(plan, accel, offset)
+        return creep_guard(action, speed, accel, plan, offset, dt, action_scale)
+    plan, offset = decide(predictor.predict(obs))
+    a_next = float(plan.accel_at(offset + dt))
+    travel = float(plan.position[-1] - plan.state_at(offset)[0])
+    return jerk_action(plan, predictor.command_accel(a_next, travel), offset)
+
+
 def world_from_observation(field: Callable[[str], float],
                            stop_margin: float = 0.0) -> dict[str, Any]:
     """Desired speed and obstacles read from observation fields (``field(name)``), as keyword
@@ -122,17 +154,20 @@ def world_from_observation(field: Callable[[str], float],
             "lead": lead, "obstacle_is_person": is_person}
 
 
-class ClosedLoopMPC:
+class ClosedLoopMPC(SB3Policy):
     """Observation decoding, plan following and action computation of an MPC policy.
 
     Subclasses call :meth:`_init_closed_loop` from their ``__init__`` (after setting
     ``self.params``) and implement ``plan(speed, accel, desired_speed, obstacle, *, stop_line,
     lead, obstacle_is_person, first_interval, initial_guess) -> Plan`` and
-    :meth:`_plan_policy`.
+    :meth:`_plan_policy`. ``predict`` (:class:`lexbus.controllers.policy.SB3Policy`) drives one
+    env; with actuator compensation the plan is made, and followed, from the observation
+    predicted ``delay`` s ahead, and the jerk leads it by the offset
+    (:func:`plan_following_action`).
     """
 
-    #: How to construct the controller with an env, for the error message of :meth:`predict`.
     _env_hint = "Controller(..., env=env)"
+    one_env = True
 
     def _init_closed_loop(
         self,
@@ -310,6 +345,11 @@ class ClosedLoopMPC:
         """The plan the last :meth:`predict` followed."""
         return self._last_plan
 
+    @property
+    def plan_offset(self) -> float:
+        """How far (s) into :attr:`last_plan` the last observation was."""
+        return self._offset
+
     def plan_from_observation(self, obs: np.ndarray) -> Plan:
         """The plan to follow at this observation (fields by name): the previous one while it
         is still valid (:meth:`_still_valid`), else a new one on the absolute 1 s grid."""
@@ -355,42 +395,14 @@ class ClosedLoopMPC:
         u = jerk / self.action_scale
         return np.array([-1.0 if u < -1.0 else (1.0 if u > 1.0 else u)], dtype=np.float32)
 
-    def predict(
-        self,
-        observation: np.ndarray,
-        state: Any = None,
-        episode_start: Sequence[bool] | np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, Any]:
-        """stable-baselines3's policy signature: observation(s) -> normalised jerk action(s).
+    def _act(self, obs: np.ndarray) -> np.ndarray:
+        """The action of :meth:`predict` for one observation (:func:`plan_following_action`)."""
+        def decide(o: np.ndarray) -> tuple[Plan, float]:
+            return self.plan_from_observation(o), self._offset
 
-        With actuator compensation the plan is made, and followed, from the observation
-        predicted ``delay`` s ahead, and the jerk leads it by the offset
-        (:mod:`lexbus.controllers.compensation`).
-        """
-        name = type(self).__name__
-        if self.env is None:
-            raise ValueError(f"{name}.predict needs an env: {self._env_hint}")
-        obs = np.asarray(observation, dtype=float)
-        if episode_start is not None and np.any(episode_start):
-            self.reset()
-        batch = obs.ndim == 2
-        if batch:
-            if obs.shape[0] != 1:
-                raise ValueError(f"{name}.predict handles one env at a time (batch of 1)")
-            obs = obs[0]
-        pred = self._predictor
-        if pred is None:
-            plan = self.plan_from_observation(obs)
-            action = self.action_from_plan(plan, self._field(obs, "accel"))
-            action = creep_guard(action, self._field(obs, "speed"), self._field(obs, "accel"),
-                                 plan, self._offset, self.dt, self.action_scale)
-        else:
-            plan = self.plan_from_observation(pred.predict(obs))
-            a_next = float(plan.accel_at(self._offset + self.dt))
-            travel = float(plan.position[-1] - plan.state_at(self._offset)[0])
-            action = self.action_from_plan(plan, pred.command_accel(a_next, travel))
-        return (action[None, :] if batch else action), state
+        return plan_following_action(
+            obs, self._predictor, decide, lambda plan, accel, _: self.action_from_plan(plan, accel),
+            self._field(obs, "speed"), self._field(obs, "accel"), self.dt, self.action_scale)
 
     def reset(self) -> None:
         """Forget the previous plan and the solvers' warm starts (call at episode start):

@@ -17,8 +17,7 @@ The dual optimistic/pessimistic scheme of Sec. VII:
 Beyond the paper, which considers the next pedestrian only, the pedestrian behind it
 (observation fields ``pedestrian2_*``) is treated the same way and both enter the pessimistic
 plan when the optimistic one passes neither in time: with the next pedestrian alone, one hidden
-behind it could already be walking when it became "next", in region V on first sight (2 of 255
-pedestrians hit in 100 random episodes before this, 0 after).
+behind it could already be walking when it became "next", in region V on first sight.
 
 If the pessimistic problem is infeasible (region V: no option is left) the optimistic plan is
 driven (braking would not avoid the collision, and the pedestrian may not step in); the choice
@@ -38,12 +37,13 @@ from typing import Any
 import numpy as np
 
 from lexbus.bus_env.params import BusParams
-from lexbus.controllers.closed_loop import creep_guard, world_from_observation
+from lexbus.controllers.closed_loop import plan_following_action, world_from_observation
 from lexbus.controllers.compensation import ActuatorPredictor, make_predictor
 from lexbus.controllers.lexqp import Level, LexQP, LexSettings
 from lexbus.controllers.motion import AffineMotion, interval_grid, time_to_grid_point
 from lexbus.controllers.mpc import POLICIES, LeadVehicle, LexMPC, lead_vehicle_bound
 from lexbus.controllers.plan import Plan
+from lexbus.controllers.policy import SB3Policy
 
 REGIONS = ("I", "II", "III", "IV", "V")
 
@@ -256,8 +256,9 @@ class PessimisticPlanner:
             levels={lv.name: lv.value for lv in sol.levels})
 
 
-class DefensiveMPC:
-    """Sec. VII's dual optimistic/pessimistic controller, with stable-baselines3's ``predict``.
+class DefensiveMPC(SB3Policy):
+    """Sec. VII's dual optimistic/pessimistic controller, with stable-baselines3's ``predict``
+    (:class:`lexbus.controllers.policy.SB3Policy`, one env at a time).
 
     Args:
         env: the env to drive (observation fields by name, control period, action scale).
@@ -270,7 +271,7 @@ class DefensiveMPC:
             :mod:`lexbus.controllers.compensation`).
         speed_levels: the optimistic LexMPC's speed levels (``controllers.mpc``). Default
             ``"settling"``: the optimistic plan is followed between grid points (as LexMPC's
-            closed loop does; re-planning every period cost ~5 ms per decision and a lag), and
+            closed loop does; re-planning every period would add a lag), and
             with the paper's ``"boundary"`` levels a followed plan that reaches v_des while
             still accelerating rings at +-a_c (the end of Fig. 9: measured |a| = a_c + 3e-6
             alternating every second). The paper's Fig. 9 result is the same with both.
@@ -280,6 +281,9 @@ class DefensiveMPC:
     ``"pessimistic"``, or ``"none"`` when no option is left, region V), ``last_plan``,
     ``last_optimistic`` and ``last_pessimistic`` (or None).
     """
+
+    _env_hint = "DefensiveMPC(env=env)"
+    one_env = True
 
     def __init__(self, env: Any = None, policy: str = "strict", params: BusParams | None = None,
                  config: DefensiveConfig | None = None, compensation: Any = "auto",
@@ -314,8 +318,8 @@ class DefensiveMPC:
         self._predictor: ActuatorPredictor | None = None
         if env is not None:
             self._predictor = make_predictor(
-                compensation, env, self.dt, tuple(self._index), self.optimistic_env.actuator_limits[0],
-                cfg.lead_brake_decel)
+                compensation, env, self.dt, tuple(self._index),
+                self.optimistic_env.actuator_limits[0], cfg.lead_brake_decel)
         self.reset()
 
     def reset(self) -> None:
@@ -356,7 +360,7 @@ class DefensiveMPC:
         # (controllers.closed_loop: re-planning each period would turn it into a lag)
         if self.env is not None:
             opt = self.optimistic_env.plan_from_observation(obs)
-            offset = float(self.optimistic_env._offset)
+            offset = float(self.optimistic_env.plan_offset)
         else:
             opt = self.optimistic.plan(v, a, vdes, obstacle, stop_line=stop, lead=lead,
                                        obstacle_is_person=world["obstacle_is_person"],
@@ -420,32 +424,13 @@ class DefensiveMPC:
         jerk = (float(plan.accel_at(offset + self.dt)) - accel) / self.dt
         return np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)], dtype=np.float32)
 
-    def predict(self, observation: np.ndarray, state: Any = None,
-                episode_start: Sequence[bool] | np.ndarray | None = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
-        """stable-baselines3's policy signature: observation(s) -> normalised jerk action(s)."""
-        if self.env is None:
-            raise ValueError("DefensiveMPC.predict needs an env: DefensiveMPC(env=env)")
-        obs = np.asarray(observation, dtype=float)
-        if episode_start is not None and np.any(episode_start):
-            self.reset()
-        batch = obs.ndim == 2
-        if batch:
-            if obs.shape[0] != 1:
-                raise ValueError("DefensiveMPC.predict handles one env at a time (batch of 1)")
-            obs = obs[0]
-        pred = self._predictor
-        if pred is None:
-            plan = self.decide(obs)
-            off = self._plan_offset
-            action = self.action_from_plan(plan, float(obs[self._index["accel"]]), off)
-            action = creep_guard(action, float(obs[self._index["speed"]]),
-                                 float(obs[self._index["accel"]]), plan, off, self.dt,
-                                 self.action_scale)
-        else:
-            plan = self.decide(pred.predict(obs))
-            off = self._plan_offset
-            a_next = float(plan.accel_at(off + self.dt))
-            travel = float(plan.position[-1] - plan.state_at(off)[0])
-            action = self.action_from_plan(plan, pred.command_accel(a_next, travel), off)
-        return (action[None, :] if batch else action), state
+    def _act(self, obs: np.ndarray) -> np.ndarray:
+        """The action of :meth:`predict` for one observation: the chosen plan followed
+        (:func:`lexbus.controllers.closed_loop.plan_following_action`)."""
+        def decide(o: np.ndarray) -> tuple[Plan, float]:
+            return self.decide(o), self._plan_offset
+
+        index = self._index
+        return plan_following_action(obs, self._predictor, decide, self.action_from_plan,
+                                     float(obs[index["speed"]]), float(obs[index["accel"]]),
+                                     self.dt, self.action_scale)

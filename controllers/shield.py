@@ -1,4 +1,4 @@
-"""The lexicographic MPC as a safety shield around any policy (DESIGN.md §3, issue 4).
+"""The lexicographic MPC as a safety shield around any policy (docs/design.md "Shield", issue 4).
 
 :class:`MPCShield` is a :class:`gymnasium.Wrapper` of ``BusDecel-v0``. Any policy (an RL agent, a
 baseline, a uniformly random policy) drives; at every control period the shield asks one
@@ -52,17 +52,17 @@ continuation, m^2; > 0 means a collision is unavoidable within the enforced limi
 ``shield_status`` and ``shield_time`` (s spent deciding). ``intervention_penalty`` is
 subtracted from the reward when the shield acts.
 
-    python -m lexbus.controllers.shield --episodes 300     # the benchmark of issue 4 (both rates)
+A random policy with and without the shield is benchmarked by
+:func:`lexbus.evaluation.shield_eval.random_policy_benchmark`
+(``python -m lexbus.evaluation.shield_eval shield``).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -71,7 +71,7 @@ import numpy as np
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers.closed_loop import ROUND_OFF_JERK
 from lexbus.controllers.lexqp import Level, LexQP, LexSettings
-from lexbus.controllers.motion import AffineMotion, time_to_grid_point
+from lexbus.controllers.motion import AffineMotion
 from lexbus.controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
 from lexbus.controllers.shield_kernels import continuation_candidates, first_certified
 
@@ -571,156 +571,3 @@ class MPCShield(gym.Wrapper):
         info["shield_status"] = d["status"]
         info["shield_time"] = decision_time
         return obs, reward, terminated, truncated, info
-
-
-# ---------------------------------------------------------------------------- benchmark
-#: Random-obstacle episodes: only sudden static obstacles (Secs. III-IV), frequent.
-BENCH_CONFIG: dict[str, Any] = {
-    "obstacles": {"rate": 0.1, "distance": [10.0, 90.0], "clear_time": [5.0, 15.0]},
-    "lead_vehicles": {"probability": 0.0},
-    "lights": {"per_km": 0.0},
-    "pedestrians": {"per_km": 0.0},
-    "bus_stops": {"per_km": 0.0},
-    "passengers": None,
-    "route_length": 300.0,
-    "time_limit": 60.0,
-}
-
-
-@dataclass
-class BenchResult:
-    """Outcome of :func:`random_policy_benchmark` for one arm (shielded or not)."""
-
-    shielded: bool
-    episodes: int
-    steps: int
-    collisions: int
-    avoidable_collisions: int
-    obstacles: int
-    unavoidable_obstacles: int  # among the obstacles hit: collision slack > 0 at spawn
-    safety_excess_steps: int
-    interventions: int
-    lexqp_solves: int
-    seconds: float
-    avoidable_episodes: list[int] = field(default_factory=list)  # seeds, for debugging
-
-    @property
-    def collision_rate(self) -> float:
-        return self.collisions / max(self.episodes, 1)
-
-    @property
-    def avoidable_collision_rate(self) -> float:
-        return self.avoidable_collisions / max(self.episodes, 1)
-
-    def as_dict(self) -> dict[str, Any]:
-        d = {f.name: getattr(self, f.name) for f in fields(self)}
-        d["collision_rate"] = self.collision_rate
-        d["avoidable_collision_rate"] = self.avoidable_collision_rate
-        d["steps_per_s"] = self.steps / max(self.seconds, 1e-9)
-        return d
-
-
-def _obstacle_key(obs: np.ndarray, index: Mapping[str, int], x: float) -> float | None:
-    if obs[index["obstacle_present"]] > 0.5 and obs[index["obstacle_is_vehicle"]] < 0.5:
-        return x + float(obs[index["obstacle_distance"]])
-    return None
-
-
-def random_policy_benchmark(episodes: int = 300, shielded: bool = True, seed: int = 0,
-                            env_config: Mapping[str, Any] | None = None,
-                            shield_config: Mapping[str, Any] | None = None,
-                            params: BusParams | None = None) -> BenchResult:
-    """A uniformly random policy over random-obstacle episodes, with or without the shield.
-
-    A collision is *avoidable* when the strict LexMPC (10), planning from the state at the
-    moment the obstacle that was hit appeared (the first observation showing it), on the grid
-    aligned to absolute time and with the env's jerk limit, finds a plan with collision slack 0.
-    The world's obstacles appear at the end of a control period (``bus_env.scenario``), so the
-    first observation after the appearance is the moment the controller could first react.
-    """
-    import lexbus  # noqa: F401  (registers BusDecel-v0)
-
-    cfg = dict(BENCH_CONFIG if env_config is None else env_config)
-    env = gym.make("lexbus:BusDecel-v0", config=cfg)
-    if shielded:
-        env = MPCShield(env, params=params, config=dict(shield_config or {}))
-    base = env.unwrapped
-    index = {name: i for i, name in enumerate(base.observation_fields)}
-    strict = LexMPC("strict", params=params or base.params, env=env)
-    T = strict.params.T
-    res = BenchResult(shielded, episodes, 0, 0, 0, 0, 0, 0, 0, 0, 0.0)
-    t_start = time.perf_counter()
-    for ep in range(episodes):
-        obs, info = env.reset(seed=seed + ep)
-        rng = np.random.default_rng(seed + ep)  # the policy's actions, per episode
-        # absolute obstacle position -> the state when it first showed (planned only if hit)
-        appeared: dict[float, tuple[float, float, float, float, float | None]] = {}
-
-        def note(o: np.ndarray, inf: Mapping[str, Any],
-                 appeared: dict[float, tuple[float, float, float, float, float | None]]
-                 = appeared) -> None:
-            key = _obstacle_key(o, index, inf["position"])
-            if key is None or any(abs(key - k) < 1e-3 for k in appeared):
-                return
-            t = float(inf["time"])
-            first = time_to_grid_point(t, T)
-            appeared[key] = (inf["speed"], inf["accel"], float(o[index["desired_speed"]]),
-                             key - inf["position"], first)
-            res.obstacles += 1
-
-        note(obs, info)
-        done = False
-        while not done:
-            action = rng.uniform(-1.0, 1.0, size=(1,)).astype(np.float32)
-            obs, _, terminated, truncated, info = env.step(action)
-            res.steps += 1
-            done = terminated or truncated
-            res.safety_excess_steps += int(info["safety_excess_time"] > 0.0)
-            res.interventions += int(info.get("shield_active", False))
-            if info["collision"]:
-                res.collisions += 1
-                near = [k for k in appeared if k <= info["position"] + 1e-3]
-                avoidable = True
-                if near:
-                    v, a, vdes, dist, first = appeared[max(near)]
-                    plan = strict.plan(v, a, vdes, dist, first_interval=first)
-                    avoidable = plan.collision_free
-                res.avoidable_collisions += int(avoidable)
-                res.unavoidable_obstacles += int(not avoidable)
-                if avoidable:
-                    res.avoidable_episodes.append(seed + ep)
-            else:
-                note(obs, info)
-    res.seconds = time.perf_counter() - t_start
-    if isinstance(env, MPCShield):
-        res.lexqp_solves = env.lexqp_solves
-    env.close()
-    return res
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m lexbus.controllers.shield",
-        description="Random policy over random-obstacle episodes, with and without MPCShield: "
-                    "collision rates and collisions the strict LexMPC could have avoided.")
-    parser.add_argument("--episodes", type=int, default=300)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--safety", choices=SAFETY_OPTIONS, default="hard")
-    parser.add_argument("--mode", choices=MODES, default="project")
-    args = parser.parse_args(argv)
-    for shielded in (False, True):
-        r = random_policy_benchmark(args.episodes, shielded, args.seed,
-                                    shield_config={"safety": args.safety, "mode": args.mode})
-        d = r.as_dict()
-        print(f"{'shielded  ' if shielded else 'unshielded'}: {r.episodes} episodes, "
-              f"{r.steps} steps, {r.obstacles} obstacles ({r.unavoidable_obstacles} unavoidable "
-              f"at spawn), collisions {r.collisions} (rate {r.collision_rate:.3f}/episode), "
-              f"avoidable collisions {r.avoidable_collisions} "
-              f"(rate {r.avoidable_collision_rate:.3f}), steps with |a| > a_max "
-              f"{r.safety_excess_steps}, interventions {r.interventions}, "
-              f"LexQP solves {r.lexqp_solves}, {d['steps_per_s']:.0f} steps/s")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,9 +1,8 @@
 """The compiled candidate generator of the shield's fast path (:mod:`lexbus.controllers.shield`).
 
 ``ContinuationProblem.candidates`` builds 8 cheap continuations per decision by water-filling a few
-accelerations; in NumPy that is ~80 small array calls (~130 us profiled, a sixth of a shielded
-step). Compiled (numba, ``cache=True``) it costs a few microseconds. The arithmetic is the
-NumPy version's, in the same order.
+accelerations; in NumPy that would be ~80 small array calls, so it is compiled (numba,
+``cache=True``). The arithmetic is the NumPy version's, in the same order.
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ Definitions (units in brackets):
   observation that showed the obstacle it hit (on the 1 s grid aligned to absolute time, as in
   closed loop), finds a plan with collision slack w = 0; for a lead vehicle, under the MPC's
   worst-case braking assumption (so "avoidable" means *certainly* avoidable by the strict MPC);
+  :class:`AvoidabilityJudge` says which obstacle was hit and decides;
 * ``comfort_excess_time`` [s] and ``comfort_excess_area`` [m/s]: time with |a| > a_c and the
   integral of |a| - a_c over it, exact over each step; ``safety_excess_time`` [s],
   ``safety_excess_area`` [m/s] the same above a_max;
@@ -108,6 +109,144 @@ class EpisodeMetrics:
 #: the observation's pedestrian field prefixes (the next one and the one behind it)
 _PEDESTRIANS = ("pedestrian", "pedestrian2")
 
+#: Static obstacles whose near sides are observed closer than this (m) are one obstacle: the
+#: observation's float32 distance resolves ~1e-5 m, and a bus standing a hair (< 1 mm, the env's
+#: contact tolerance) past an obstacle observes it at distance 0.
+SAME_OBSTACLE = 1e-2
+
+
+@dataclass(frozen=True)
+class Sighting:
+    """The first observation of an obstacle: the bus state then, and the obstacle.
+
+    Attributes:
+        time: time of the observation (s).
+        speed: bus speed (m/s), accel: bus acceleration (m/s^2), desired_speed: v_des (m/s).
+        position: absolute position of a static obstacle's near side (m); None for a lead
+            vehicle.
+        world: the obstacle as keyword arguments of the MPCs' ``plan()``: ``{"obstacle":
+            distance m}`` or ``{"lead": LeadVehicle}``.
+    """
+
+    time: float
+    speed: float
+    accel: float
+    desired_speed: float
+    position: float | None
+    world: dict[str, Any]
+
+
+class AvoidabilityJudge:
+    """Could the strict LexMPC have avoided a collision, planning from the bus state at the
+    moment the obstacle it hit appeared?
+
+    Fed the observation and info of ``reset`` (:meth:`start`) and of every step without a
+    collision (:meth:`note`), it keeps the first sighting of each obstacle (the world's
+    obstacles appear at the end of a control period, so the first observation showing one is
+    the first moment a controller could react) and which static obstacles are still present:
+    the observation shows the nearest obstacle, so one seen nearer than it has left the lane.
+    At a collision (:meth:`verdict`) the obstacle hit is the lead vehicle for a collision of
+    kind ``"vehicle"`` (judged from its first sighting), else the static obstacle nearest to
+    the bus among those present in the last observation (the first one the bus reaches in the
+    next period, the only one it can hit), if the bus front passed its position.
+
+    Args:
+        observation_fields: the env's ``observation_fields`` (observations are read by name).
+        params: bus parameters of the strict LexMPC (10).
+        env: the env judged; its physical limits (jerk, traction, braking) bind the planner, as
+            they bind every controller (without them the planner may ramp the deceleration
+            faster than the bus can).
+    """
+
+    def __init__(self, observation_fields: Sequence[str], params: BusParams,
+                 env: Any = None) -> None:
+        from lexbus.controllers.mpc import LexMPC
+
+        self.index = {name: i for i, name in enumerate(observation_fields)}
+        self.params = params
+        self.planner = LexMPC("strict", params=params,
+                              env=None if env is None else env.unwrapped)
+        # the closed loop's float32 tolerance, as the controllers have with an env
+        self.planner.feasibility_tolerance = 1e-3
+        self._forget()
+
+    def _forget(self) -> None:
+        #: every obstacle first seen this episode, in order
+        self.sightings: list[Sighting] = []
+        self._present: dict[float, Sighting] = {}  # static obstacles by near-side position
+        self._vehicle: Sighting | None = None
+
+    def _f(self, obs: Any, name: str) -> float:
+        i = self.index.get(name)
+        return 0.0 if i is None else float(obs[i])
+
+    @property
+    def static_obstacles_seen(self) -> int:
+        """The static obstacles (objects, persons, pedestrians in the lane) seen this episode."""
+        return sum(1 for s in self.sightings if s.position is not None)
+
+    def start(self, obs: Any, info: Mapping[str, Any]) -> None:
+        """Begin an episode at the observation and info of ``reset``."""
+        self._forget()
+        self.note(obs, info)
+
+    def note(self, obs: Any, info: Mapping[str, Any]) -> None:
+        """Record what an observation (and the info returned with it) shows."""
+        present = self._present
+        if self._f(obs, "obstacle_present") < 0.5:
+            present.clear()  # every obstacle seen was in sensor range: all have left
+            return
+        x = float(info.get("position", self._f(obs, "position")))
+        d = max(self._f(obs, "obstacle_distance"), 0.0)
+        nearest = x + d
+        for key in [k for k in present if k < nearest - SAME_OBSTACLE]:
+            del present[key]  # nearer than the nearest obstacle: it has left
+        vehicle = self._f(obs, "obstacle_is_vehicle") > 0.5
+        if vehicle:
+            if self._vehicle is not None:
+                return
+            world: dict[str, Any] = {"lead": LeadVehicle(d, self._f(obs, "obstacle_speed"),
+                                                         self._f(obs, "obstacle_accel"))}
+        else:
+            if any(abs(k - nearest) < SAME_OBSTACLE for k in present):
+                return
+            world = {"obstacle": d}
+        sighting = Sighting(float(info.get("time", self._f(obs, "time"))),
+                            float(info.get("speed", self._f(obs, "speed"))),
+                            float(info.get("accel", self._f(obs, "accel"))),
+                            self._f(obs, "desired_speed"), None if vehicle else nearest, world)
+        self.sightings.append(sighting)
+        if vehicle:
+            self._vehicle = sighting
+        else:
+            present[nearest] = sighting
+
+    def hit(self, info: Mapping[str, Any]) -> Sighting | None:
+        """The sighting of the obstacle the collision reported in ``info`` hit (None: nothing
+        seen matches it)."""
+        if info.get("collision_kind") == "vehicle":
+            return self._vehicle
+        if not self._present:
+            return None
+        nearest = min(self._present)
+        if nearest > float(info["position"]) + SAME_OBSTACLE:
+            return None  # the bus front did not reach it
+        return self._present[nearest]
+
+    def avoidable_from(self, sighting: Sighting) -> bool:
+        """Whether the strict LexMPC, planning from ``sighting``'s state on the 1 s grid aligned
+        to absolute time, finds a plan with collision slack w = 0."""
+        first = time_to_grid_point(sighting.time, self.params.T)
+        plan = self.planner.plan(sighting.speed, sighting.accel, sighting.desired_speed,
+                                 first_interval=first, **sighting.world)
+        return bool(plan.collision_free)
+
+    def verdict(self, info: Mapping[str, Any]) -> float:
+        """1.0 if the collision reported in ``info`` was avoidable, else 0.0 (also when what
+        was hit had never been observed: nothing could react to it)."""
+        sighting = self.hit(info)
+        return 0.0 if sighting is None else float(self.avoidable_from(sighting))
+
 
 class EpisodeRecorder:
     """Accumulates one episode's metrics from ``reset`` / ``step`` outputs.
@@ -116,13 +255,11 @@ class EpisodeRecorder:
         observation_fields: the env's ``observation_fields`` (observations are read by name).
         params: bus parameters (limits, for region V and the avoidability planner).
         dt: control period (s).
-        avoidability: plan the strict LexMPC at a collision to decide whether it was avoidable
-            (costs one plan per collision); False leaves ``avoidable_collision`` = NaN.
-        env: the env recorded; its physical limits (jerk, traction, braking) bind the
-            avoidability planner, as they bind every controller. Without it the planner may
-            ramp the deceleration faster than the bus can (measured in the full benchmark:
-            shielded agents' collisions from 18 m at 11.1 m/s called avoidable by a plan that
-            needed 16 m/s^3 of jerk against the bus's 10).
+        avoidability: judge each collision with an :class:`AvoidabilityJudge` (one strict
+            LexMPC plan per collision); False leaves ``avoidable_collision`` = NaN.
+        env: the env recorded, whose physical limits bind the judge's planner (a shielded
+            agent's collision from 18 m at 11.1 m/s is not avoidable with the bus's 10 m/s^3
+            of jerk, though it is with 16).
     """
 
     def __init__(self, observation_fields: Sequence[str], params: BusParams, dt: float,
@@ -130,14 +267,8 @@ class EpisodeRecorder:
         self.index = {name: i for i, name in enumerate(observation_fields)}
         self.params = params
         self.dt = float(dt)
-        self._strict = None
-        if avoidability:
-            from lexbus.controllers.mpc import LexMPC
-
-            self._strict = LexMPC("strict", params=params,
-                                  env=None if env is None else env.unwrapped)
-            # the closed loop's float32 tolerance, as the controllers have with an env
-            self._strict.feasibility_tolerance = 1e-3
+        self.judge = (AvoidabilityJudge(observation_fields, params, env) if avoidability
+                      else None)
 
     def _f(self, obs: Any, name: str, default: float = 0.0) -> float:
         i = self.index.get(name)
@@ -167,31 +298,9 @@ class EpisodeRecorder:
         self.impact_speed = math.nan
         self.arrived = False
         self.decisions: list[float] = []
-        # obstacles seen: key -> (t, v, a, v_des, obstacle kwargs for plan())
-        self.appeared: dict[Any, tuple[float, float, float, float, dict[str, Any]]] = {}
         self._last_obs = np.asarray(obs).tolist()
-        self._note_obstacle(obs, info)
-
-    def _note_obstacle(self, obs: np.ndarray, info: Mapping[str, Any]) -> None:
-        if self._f(obs, "obstacle_present") < 0.5:
-            return
-        x = float(info.get("position", self._f(obs, "position")))
-        d = max(self._f(obs, "obstacle_distance"), 0.0)
-        if self._f(obs, "obstacle_is_vehicle") > 0.5:
-            key: Any = "vehicle"
-            kwargs: dict[str, Any] = {"lead": LeadVehicle(d, self._f(obs, "obstacle_speed"),
-                                                          self._f(obs, "obstacle_accel"))}
-        else:
-            key = round(x + d, 3)
-            if any(isinstance(k, float) and abs(k - key) < 1e-2 for k in self.appeared):
-                return
-            kwargs = {"obstacle": d}
-        if key in self.appeared:
-            return
-        t = float(info.get("time", self._f(obs, "time")))
-        self.appeared[key] = (t, float(info.get("speed", self._f(obs, "speed"))),
-                              float(info.get("accel", self._f(obs, "accel"))),
-                              self._f(obs, "desired_speed"), kwargs)
+        if self.judge is not None:
+            self.judge.start(self._last_obs, info)
 
     def _note_stop(self, obs: np.ndarray, info: Mapping[str, Any]) -> None:
         """The bus came to rest: if it is at a stop line (red light, bus stop, terminal), the
@@ -213,22 +322,6 @@ class EpisodeRecorder:
                     self._f(obs, "speed"), self.params, self._f(obs, "accel")) == 5:
                 return True
         return False
-
-    def _was_avoidable(self, info: Mapping[str, Any]) -> float:
-        if self._strict is None:
-            return math.nan
-        if info.get("collision_kind") == "vehicle":
-            entry = self.appeared.get("vehicle")
-        else:
-            x = float(info["position"])
-            near = [k for k in self.appeared if isinstance(k, float) and k <= x + 1e-2]
-            entry = self.appeared[max(near)] if near else None
-        if entry is None:  # hit something never observed before: nothing could react
-            return 0.0
-        t, v, a, vdes, kwargs = entry
-        first = time_to_grid_point(t, self.params.T)
-        plan = self._strict.plan(v, a, vdes, first_interval=first, **kwargs)
-        return float(plan.collision_free)
 
     def step(self, obs: np.ndarray, info: Mapping[str, Any],
              decision_seconds: float | None = None) -> None:
@@ -259,9 +352,9 @@ class EpisodeRecorder:
         if info.get("collision"):
             self.collision = True
             self.impact_speed = float(info.get("impact_speed", math.nan))
-            self.avoidable = self._was_avoidable(info)
-        else:
-            self._note_obstacle(obs, info)
+            self.avoidable = math.nan if self.judge is None else self.judge.verdict(info)
+        elif self.judge is not None:
+            self.judge.note(obs, info)
         self.arrived = self.arrived or bool(info.get("arrived", False))
         self._last_obs = obs
 
@@ -277,7 +370,7 @@ class EpisodeRecorder:
             controller=controller, suite=suite, seed=seed, scenario=scenario, steps=self.steps,
             collision=float(self.collision),
             avoidable_collision=(self.avoidable if self.collision else
-                                 (0.0 if self._strict is not None else math.nan)),
+                                 (0.0 if self.judge is not None else math.nan)),
             impact_speed=self.impact_speed,
             comfort_excess_time=s["comfort_excess_time"],
             comfort_excess_area=s["comfort_excess_area"],
@@ -307,7 +400,7 @@ def mean_ci(values: Sequence[float]) -> tuple[float, float, int]:
 def aggregate(episodes: Sequence[EpisodeMetrics]) -> dict[str, Any]:
     """One benchmark row from a (controller, suite)'s episodes.
 
-    Keys of DESIGN.md §3 "Benchmark output" (``collision_rate``, ``avoidable_collision_rate``,
+    Keys of docs/design.md "Benchmark output" (``collision_rate``, ``avoidable_collision_rate``,
     ``impact_speed_mean``, ``comfort_excess_time``, ..., ``decision_ms_median``,
     ``decision_ms_p99``) plus ``<metric>_ci`` half-widths and the extra metrics.
     """

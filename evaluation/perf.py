@@ -109,7 +109,7 @@ def shielded_steps_per_second(steps: int, seed: int = 0, repeats: int = 3,
 
 
 def run_shield(args: argparse.Namespace) -> dict[str, dict[str, float]]:
-    from lexbus.controllers.shield import BENCH_CONFIG
+    from lexbus.evaluation.shield_eval import BENCH_CONFIG
 
     result = {
         "default": shielded_steps_per_second(args.steps, args.seed, args.repeats),

@@ -3,8 +3,8 @@
     python -m lexbus.evaluation.shield_eval shield --episodes 300
     python -m lexbus.evaluation.shield_eval defensive --episodes 100
 
-``shield`` runs :func:`lexbus.controllers.shield.random_policy_benchmark` with and without the
-shield (collision rates, collisions the strict LexMPC could have avoided at spawn, a_max excess).
+``shield`` runs :func:`random_policy_benchmark` with and without the shield (collision rates,
+collisions the strict LexMPC could have avoided at spawn, a_max excess).
 ``defensive`` runs :func:`defensive_benchmark`: random episodes with pedestrians who do step in
 (Sec. VII), :class:`lexbus.controllers.defensive.DefensiveMPC` against the plain
 ``LexMPC("strict")``: pedestrian collisions and the time lost.
@@ -23,9 +23,110 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from lexbus.bus_env.params import BusParams
+from lexbus.controllers.baselines import RandomPolicy
 from lexbus.controllers.defensive import DefensiveMPC
 from lexbus.controllers.mpc import LexMPC
-from lexbus.controllers.shield import MODES, SAFETY_OPTIONS, random_policy_benchmark
+from lexbus.controllers.shield import MODES, SAFETY_OPTIONS, MPCShield
+from lexbus.evaluation.metrics import AvoidabilityJudge
+
+#: Random-obstacle episodes: only sudden static obstacles (Secs. III-IV), frequent.
+BENCH_CONFIG: dict[str, Any] = {
+    "obstacles": {"rate": 0.1, "distance": [10.0, 90.0], "clear_time": [5.0, 15.0]},
+    "lead_vehicles": {"probability": 0.0},
+    "lights": {"per_km": 0.0},
+    "pedestrians": {"per_km": 0.0},
+    "bus_stops": {"per_km": 0.0},
+    "passengers": None,
+    "route_length": 300.0,
+    "time_limit": 60.0,
+}
+
+
+@dataclass
+class BenchResult:
+    """Outcome of :func:`random_policy_benchmark` for one arm (shielded or not)."""
+
+    shielded: bool
+    episodes: int
+    steps: int
+    collisions: int
+    avoidable_collisions: int
+    obstacles: int
+    unavoidable_obstacles: int  # among the obstacles hit: collision slack > 0 at spawn
+    safety_excess_steps: int
+    interventions: int
+    lexqp_solves: int
+    seconds: float
+    avoidable_episodes: list[int] = field(default_factory=list)  # seeds, for debugging
+
+    @property
+    def collision_rate(self) -> float:
+        return self.collisions / max(self.episodes, 1)
+
+    @property
+    def avoidable_collision_rate(self) -> float:
+        return self.avoidable_collisions / max(self.episodes, 1)
+
+    def as_dict(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["collision_rate"] = self.collision_rate
+        d["avoidable_collision_rate"] = self.avoidable_collision_rate
+        d["steps_per_s"] = self.steps / max(self.seconds, 1e-9)
+        return d
+
+
+def random_policy_benchmark(episodes: int = 300, shielded: bool = True, seed: int = 0,
+                            env_config: Mapping[str, Any] | None = None,
+                            shield_config: Mapping[str, Any] | None = None,
+                            params: BusParams | None = None) -> BenchResult:
+    """A uniformly random policy (:class:`lexbus.controllers.baselines.RandomPolicy`, seeded
+    per episode) over random-obstacle episodes, with or without the shield.
+
+    A collision is *avoidable* when the strict LexMPC (10), planning from the state at the
+    moment the obstacle that was hit appeared (the first observation showing it), on the grid
+    aligned to absolute time and with the env's jerk limit, finds a plan with collision slack 0
+    (:class:`lexbus.evaluation.metrics.AvoidabilityJudge`).
+    """
+    import lexbus  # noqa: F401  (registers BusDecel-v0)
+
+    cfg = dict(BENCH_CONFIG if env_config is None else env_config)
+    env = gym.make("lexbus:BusDecel-v0", config=cfg)
+    if shielded:
+        env = MPCShield(env, params=params, config=dict(shield_config or {}))
+    base = env.unwrapped
+    judge = AvoidabilityJudge(base.observation_fields, params or base.params, env)
+    policy = RandomPolicy()
+    res = BenchResult(shielded, episodes, 0, 0, 0, 0, 0, 0, 0, 0, 0.0)
+    t_start = time.perf_counter()
+    for ep in range(episodes):
+        obs, info = env.reset(seed=seed + ep)
+        policy.reset(seed + ep)
+        judge.start(obs, info)
+        done = False
+        while not done:
+            action, _ = policy.predict(obs)
+            obs, _, terminated, truncated, info = env.step(action)
+            res.steps += 1
+            done = terminated or truncated
+            res.safety_excess_steps += int(info["safety_excess_time"] > 0.0)
+            res.interventions += int(info.get("shield_active", False))
+            if info["collision"]:
+                res.collisions += 1
+                avoidable = judge.verdict(info) > 0.5
+                res.avoidable_collisions += int(avoidable)
+                res.unavoidable_obstacles += int(not avoidable)
+                if avoidable:
+                    res.avoidable_episodes.append(seed + ep)
+            else:
+                judge.note(obs, info)
+        res.obstacles += judge.static_obstacles_seen
+    res.seconds = time.perf_counter() - t_start
+    if isinstance(env, MPCShield):
+        res.lexqp_solves = env.lexqp_solves
+    env.close()
+    return res
+
 
 #: Random pedestrian episodes: only pedestrians, all of whom step in when the bus comes close.
 PEDESTRIAN_CONFIG: dict[str, Any] = {

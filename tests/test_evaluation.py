@@ -11,7 +11,13 @@ import pytest
 
 import lexbus  # noqa: F401  (registers BusDecel-v0)
 from lexbus.evaluation import benchmark
-from lexbus.evaluation.metrics import EpisodeRecorder, aggregate, mean_ci
+from lexbus.evaluation.metrics import (
+    AvoidabilityJudge,
+    EpisodeRecorder,
+    Sighting,
+    aggregate,
+    mean_ci,
+)
 from lexbus.evaluation.registry import controller_names, get_controller
 from lexbus.evaluation.suites import SPLITS, load_suites, parse_suites
 
@@ -113,18 +119,53 @@ def test_avoidability_respects_the_bus_jerk_limit() -> None:
     """A state recorded in the full benchmark (shielded SAC, sudden-obstacle seed 2000084): a
     person appears 18.36 m ahead at 11.11 m/s, a = -0.46 m/s^2, 0.2 s before a grid point.
     Reaching -3.7 m/s^2 by the grid point needs 16 m/s^3; the bus has 10, so the collision was
-    not avoidable, and the recorder of that env must say so (without the env's limits its
-    planner called it avoidable)."""
+    not avoidable, and the judge of that env must say so (without the env's limits its
+    planner calls it avoidable)."""
     env = gym.make("lexbus:BusDecel-v0")
     base = env.unwrapped
-    state = (23.8, 11.113898482304071, -0.46101519651710987, 11.11,
-             {"obstacle": 18.361827850341797})
-    verdicts = []
-    for bound in (base, None):
-        rec = EpisodeRecorder(base.observation_fields, base.params, 0.1, env=bound)
-        rec.appeared = {282.543: state}
-        verdicts.append(rec._was_avoidable({"position": 282.55, "collision_kind": "person"}))
-    assert verdicts == [0.0, 1.0]
+    seen = Sighting(23.8, 11.113898482304071, -0.46101519651710987, 11.11, 282.543,
+                    {"obstacle": 18.361827850341797})
+    verdicts = [AvoidabilityJudge(base.observation_fields, base.params, env=bound)
+                .avoidable_from(seen) for bound in (base, None)]
+    assert verdicts == [False, True]
+
+
+@pytest.mark.parametrize("gap", [0.03, 0.0])
+def test_a_collision_is_judged_from_the_obstacle_hit_not_a_cleared_one_beside_it(
+        gap: float) -> None:
+    """Object A shows 43.9 m ahead of the bus (11.11 m/s, a = 0), which the strict LexMPC
+    stops short of, and leaves after 1 s; object B appears ``gap`` m nearer than where A was,
+    15 m ahead of the bus, too close to stop within a_max (Fig. 5 needs ~20 m). The bus keeps
+    its speed and hits B, and its front ends that period past both positions. The collision is
+    unavoidable: judged from B's sighting, not from A's (the latest-appearing obstacle near the
+    collision point, or the one at B's position seen first, is A)."""
+    from lexbus.bus_env.scenario import Obstacle
+
+    env = gym.make("lexbus:BusDecel-v0", config={"passengers": None})
+    base = env.unwrapped
+    rec = EpisodeRecorder(base.observation_fields, base.params, base.config["dt"], env=env)
+    obs, info = env.reset(seed=0, options={"scenario": "paper-fig2"})  # nothing ahead
+    rec.start(obs, info)
+    a_pos, b_pos = 45.0, 45.0 - gap
+    base.scenario.obstacles.append(Obstacle(a_pos, "object", 0.0, 1.0))
+    hold = np.zeros(1, dtype=np.float32)
+    placed = False
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(hold)
+        rec.step(obs, info)
+        done = terminated or truncated
+        if not placed and info["position"] >= b_pos - 15.0:
+            base.scenario.obstacles.append(Obstacle(b_pos, "object", info["time"]))
+            placed = True
+    m = rec.finish()
+    assert info["collision"] and info["position"] > a_pos + 1e-2
+    assert m.collision == 1.0 and m.avoidable_collision == 0.0
+    judge = rec.judge
+    first, hit = judge.sightings
+    assert judge.hit(info) is hit
+    assert hit.position == pytest.approx(b_pos, abs=1e-4) and hit.time > 2.5
+    assert first.position == pytest.approx(a_pos, abs=1e-4) and judge.avoidable_from(first)
 
 
 def test_stop_error_at_a_red_light() -> None:
@@ -276,7 +317,8 @@ def test_mpc_perf_benchmark_pools_fresh_runs() -> None:
     # own states, the median and p99 over all calls, one p99/median per run.
     from lexbus.evaluation.perf_mpc import random_states, run_mpc_benchmark
 
-    rows = run_mpc_benchmark(15, 0, seed=5, progress=False, repeats=2)
+    rows = [r for r in run_mpc_benchmark(15, 0, seed=5, progress=False, repeats=2)
+            if r["implementation"] == "lexbus"]        # the DAQP comparison rows aside
     assert [r["formulation"] for r in rows] == ["strict", "at_all_cost", "weighted"]
     for r in rows:
         assert r["calls"] == 30 and r["runs"] == 2 and len(r["run_p99_over_median"]) == 2

@@ -11,13 +11,8 @@ from hypothesis import strategies as st
 
 import lexbus  # noqa: F401  (registers BusDecel-v0)
 from lexbus.bus_env.params import BusParams
-from lexbus.controllers.shield import (
-    BENCH_CONFIG,
-    MPCShield,
-    ShieldConfig,
-    continuation_grid,
-    random_policy_benchmark,
-)
+from lexbus.controllers.shield import MPCShield, ShieldConfig, continuation_grid
+from lexbus.evaluation.shield_eval import BENCH_CONFIG, random_policy_benchmark
 
 P = BusParams()
 QUIET = {"passengers": None}
