@@ -183,6 +183,11 @@ class ClosedLoopMPC(SB3Policy):
             raise ValueError("lead_brake_decel must be > 0")
         self.gap = _finite("gap", gap)
         self.stop_margin = _finite("stop_margin", stop_margin)
+        # a negative gap or margin would let the "optimal" plan end inside the lead vehicle or
+        # past the stop line
+        for name, value in (("gap", self.gap), ("stop_margin", self.stop_margin)):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0 m, got {value}")
         self._accel_bounds: tuple[float, float] | None = None
         self._max_jerk: float | None = None
         self.env = None
