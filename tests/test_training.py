@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 import lexbus  # noqa: F401  (registers BusDecel-v0)
 from lexbus.controllers.shield import MPCShield
-from lexbus.training import PRETRAINED, load_agent, load_pretrained
+from lexbus.training import PRETRAINED, load_agent, load_pretrained, pretrained_dir
 from lexbus.training.agents import ShieldSAC, algo_class
 from lexbus.training.features import FEATURE_NAMES, FeatureConfig, FeatureMap
 from lexbus.training.imitation import ImitationConfig, NumpyMLP, fit, train_imitation
@@ -177,7 +177,7 @@ def test_training_smoke(tmp_path: Path, algo: str, shield: str) -> None:
         assert metrics["training"]["shield_interventions"] > 0  # random actions get corrected
     assert (run / "eval" / "evaluations.npz").is_file()
     assert any((run / "checkpoints").glob("model_*_steps.zip"))
-    agent = load_agent(run)
+    agent = load_agent(run, trust=True)
     assert agent.shield_mode == (None if shield == "none" else shield)
     env = agent.wrap(gym.make("lexbus:BusDecel-v0", config=TINY_ENV))
     assert isinstance(env, MPCShield) == (shield != "none")
@@ -212,7 +212,7 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path: Path) -> None:
     cfg = _tiny("sac")
     cfg["normalize"] = True  # the policy must carry VecNormalize's statistics
     run = train("sac", cfg, seed=2, timesteps=64, run_dir=tmp_path / "run", progress=False)
-    a, b = load_agent(run), load_agent(run / "agent.json")
+    a, b = load_agent(run, trust=True), load_agent(run / "agent.json", trust=True)
     assert a.spec["normalize"] is not None
     env = gym.make("lexbus:BusDecel-v0", config=TINY_ENV)
     obs, _ = env.reset(seed=1_000_003)
@@ -245,7 +245,7 @@ def test_resume_from_checkpoint_continues_the_step_count(tmp_path: Path) -> None
     run = train("sac", cfg, seed=0, timesteps=64, run_dir=tmp_path / "a", progress=False)
     ckpt = run / "checkpoints" / "model_32_steps.zip"
     assert ckpt.is_file() and (run / "checkpoints" / "model_replay_buffer_32_steps.pkl").is_file()
-    run2 = train("sac", cfg, seed=0, timesteps=96, run_dir=tmp_path / "b", resume=ckpt,
+    run2 = train("sac", cfg, seed=0, timesteps=96, run_dir=tmp_path / "b", resume=ckpt, trust=True,
                  progress=False)
     meta = json.loads((run2 / "meta.json").read_text())
     assert meta["timesteps"] == 96 and meta["resumed_from"] == str(ckpt)
@@ -305,7 +305,7 @@ def test_imitation_pipeline_end_to_end(tmp_path: Path) -> None:
     assert metrics["history"][1]["learner_steps"] > 0  # DAgger let the net drive
     assert math.isfinite(metrics["heldout_expert_states"]["mae"])
     assert metrics["decision_time"]["policy_single_obs"]["median_us"] > 0
-    agent = load_agent(tmp_path)
+    agent = load_agent(tmp_path, trust=True)
     obs, _ = _ENV.reset(seed=1_000_000)
     assert agent.predict(obs)[0].shape == (1,)
 
@@ -343,3 +343,32 @@ def test_pretrained_agent_reads_bus_traffic_observations_by_field_name() -> None
     base = agent.policy.feature_map.for_fields(decel)
     np.testing.assert_array_equal(base(sub), agent.policy.feature_map(obs))
     env.close()
+
+
+@pytest.mark.parametrize("name", ["sac", "sac-shield", "ppo-shield"])
+def test_shipped_zip_is_a_plain_sb3_model_of_the_bus_features(name: str) -> None:
+    """The shipped .zip loads with plain SB3 and acts on BusFeatures observations exactly as
+    load_pretrained's policy acts on the raw ones; on raw observations SB3 refuses (documented:
+    load_pretrained applies the feature map, and the shipped agents use no VecNormalize)."""
+    from lexbus.training.agents import ALGOS
+    from lexbus.training.features import BusFeatures
+
+    agent = load_pretrained(name)
+    assert agent.spec["normalize"] is None
+    model = ALGOS[agent.spec["algo"]][0].load(str(pretrained_dir() / agent.spec["model"]),
+                                              device="cpu")
+    assert model.observation_space.shape == (len(FEATURE_NAMES),)
+    raw_env = agent.wrap(gym.make("lexbus:BusDecel-v0"))
+    assert raw_env.observation_space.shape != model.observation_space.shape
+    feat_env = BusFeatures(agent.wrap(gym.make("lexbus:BusDecel-v0")))
+    raw, _ = raw_env.reset(seed=validation_seeds(1)[0])
+    feats, _ = feat_env.reset(seed=validation_seeds(1)[0])
+    with pytest.raises(ValueError, match="Unexpected observation shape"):
+        model.predict(raw, deterministic=True)
+    for _ in range(25):
+        ours, _ = agent.predict(raw)
+        plain, _ = model.predict(feats, deterministic=True)
+        np.testing.assert_allclose(ours, np.clip(plain, -1.0, 1.0), atol=1e-5)
+        raw, *_ = raw_env.step(ours)
+        feats, *_ = feat_env.step(ours)
+        np.testing.assert_allclose(feats, _FMAP(raw), atol=1e-6)

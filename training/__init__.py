@@ -22,16 +22,44 @@ normalisation it was trained with); the shield is never inside the policy: a shi
 ``shield_mode`` "project" or "override" and must drive inside ``agent.wrap(env)``, an unshielded
 one has ``shield_mode`` None (``wrap`` returns the env unchanged). ``imitation-shield`` is the
 imitation policy with ``shield_mode="project"``.
+
+Untrusted files. An SB3 agent file (``.zip``) and a ``vecnormalize.pkl`` / replay buffer are
+*pickles*: loading one runs whatever code it holds. The shipped agents load by name
+(:func:`load_pretrained`, part of the installed package); an agent from a path
+(:func:`load_agent`) or a checkpoint to resume (``train(resume=...)``) loads only with
+``trust=True`` (CLI ``--trust``), otherwise :class:`UntrustedFileError` says why. Configs are read
+with ``yaml.safe_load`` (no ``!!python`` tags).
+
+Plain stable-baselines3. A shipped ``.zip`` is an ordinary SB3 save of the trained network, and
+its input is the 31 scaled features of :class:`lexbus.training.features.BusFeatures` (distances
+over the sensor range, the phase in the MPC's 1 s grid, braking demands), not the env's 28 raw
+observation fields: ``SAC.load("training/pretrained/sac.zip").predict(raw_obs)`` fails with SB3's
+"Unexpected observation shape". With plain SB3, drive it in ``BusFeatures(env)`` (a shielded
+agent in ``BusFeatures(MPCShield(env, mode="project"))``); the shipped agents were trained
+without VecNormalize, so nothing else is needed. :func:`load_pretrained` does this for you and
+is the documented way: its policy takes raw observations, applies the feature map (by field name,
+so BusTraffic-v0's observations work too) and any normalisation, and carries the shield mode.
 """
 
 from __future__ import annotations
 
 import json
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+#: why a file from a path needs ``trust=True`` (the end of every :class:`UntrustedFileError`)
+PICKLE_WARNING = ("SB3 agent files (.zip) and VecNormalize / replay-buffer files (.pkl) are "
+                  "pickles, and unpickling runs any code the file holds; pass trust=True "
+                  "(CLI: --trust) only for files you made or trust")
+
+
+class UntrustedFileError(ValueError):
+    """Loading a file from a path would unpickle it, and ``trust=True`` was not given."""
+
 
 #: name -> (file stem under training/pretrained/, shield mode override or None to keep the spec's)
 PRETRAINED: dict[str, tuple[str, str | None]] = {
@@ -126,7 +154,9 @@ def _from_spec(spec_path: Path, name: str, shield_mode: Any = "keep") -> LoadedA
 
 def load_pretrained(name: str) -> LoadedAgent:
     """A shipped agent: ``sac``, ``sac-shield``, ``ppo-shield``, ``imitation`` or
-    ``imitation-shield`` (see the module docstring for how to drive it)."""
+    ``imitation-shield`` (see the module docstring for how to drive it). Its files are part of
+    the installed package, so no ``trust`` is asked for. Its ``policy`` acts from raw
+    observations; the ``.zip``'s own network expects ``BusFeatures`` (module docstring)."""
     if name not in PRETRAINED:
         raise ValueError(f"unknown pretrained agent {name!r}; choose from {', '.join(PRETRAINED)}")
     stem, mode = PRETRAINED[name]
@@ -136,19 +166,54 @@ def load_pretrained(name: str) -> LoadedAgent:
     return _from_spec(path, name, "keep" if mode is None else mode)
 
 
-def load_agent(source: str | Path) -> LoadedAgent:
-    """A pretrained name, a run folder of ``training.train`` / ``training.imitation`` (its
-    ``agent.json``) or the path of such a JSON spec."""
+def load_agent(source: str | Path, *, trust: bool = False) -> LoadedAgent:
+    """A pretrained name (:func:`load_pretrained`), or from a path: a run folder of
+    ``training.train`` / ``training.imitation`` (its ``agent.json``) or the path of such a JSON
+    spec, only with ``trust=True`` (an SB3 agent file is a pickle: :class:`UntrustedFileError`
+    otherwise, before any file is opened)."""
     if isinstance(source, str) and source in PRETRAINED:
         return load_pretrained(source)
     path = Path(source)
     if path.is_dir():
         path = path / "agent.json"
     if not path.is_file():
-        raise ValueError(f"no agent at {source!r} (expected a pretrained name: "
+        raise ValueError(f"no agent at {str(source)!r} (expected a pretrained name: "
                          f"{', '.join(PRETRAINED)}, a run folder or an agent .json)")
-    return _from_spec(path, str(source))
+    if not trust:
+        raise UntrustedFileError(f"refusing to load the agent at {str(source)!r} without trust: "
+                                 f"{PICKLE_WARNING}. The shipped agents load by name: "
+                                 f"{', '.join(PRETRAINED)}")
+    try:
+        return _from_spec(path, str(source))
+    except (OSError, KeyError, TypeError, json.JSONDecodeError, zipfile.BadZipFile) as err:
+        raise ValueError(f"cannot load the agent at {str(source)!r}: "
+                         f"{type(err).__name__}: {err}") from err
 
 
-__all__: Sequence[str] = ("LoadedAgent", "PRETRAINED", "load_agent", "load_pretrained",
-                          "pretrained_dir")
+def read_yaml(path: str | Path, what: str = "config") -> Any:
+    """``yaml.safe_load`` of a file, every failure a one-line ``ValueError`` naming the file: a
+    missing or unreadable file, a syntax error, a ``!!python`` tag (safe_load builds no Python
+    objects: such a tag is refused, never run)."""
+    import yaml
+
+    try:
+        text = Path(path).read_text()
+    except FileNotFoundError:
+        raise ValueError(f"{what} {str(path)!r}: no such file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        reason = getattr(err, "strerror", None) or str(err)
+        raise ValueError(f"{what} {str(path)!r}: cannot read it ({reason})") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f", line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(err, "problem", None) or str(err)
+        hint = (" (read with yaml.safe_load, which builds no Python objects)"
+                if "constructor" in str(problem) else "")
+        raise ValueError(f"{what} {str(path)!r}{where}: not plain YAML: "
+                         f"{' '.join(str(problem).split())}{hint}") from None
+
+
+__all__: Sequence[str] = ("PICKLE_WARNING", "PRETRAINED", "LoadedAgent", "UntrustedFileError",
+                          "load_agent", "load_pretrained", "pretrained_dir", "read_yaml")

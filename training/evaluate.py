@@ -1,12 +1,15 @@
 """Compare a learning agent with ``LexMPC("strict")`` on validation episodes, against targets.
 
     python -m lexbus.training.evaluate sac-shield --episodes 20
-    python -m lexbus.training.evaluate runs/sac-project-0 --episodes 20 --json out.json
+    python -m lexbus.training.evaluate runs/sac-project-0 --trust --episodes 20 --json out.json
 
 The agent is a pretrained name (``training.load_pretrained``) or a run folder of
-``training.train``; a shielded agent drives inside its ``MPCShield``. Both drive the *default*
-``BusDecel-v0`` config (or ``--env-config FILE``) on the validation seeds 1_000_000 + i
-(:func:`lexbus.training.seeds.validation_seeds`), never the test seeds.
+``training.train`` (``--agent PATH`` works too), which loads only with ``--trust``: its SB3
+``.zip`` is a pickle, and unpickling runs code (``training.UntrustedFileError``). A shielded
+agent drives inside its ``MPCShield``. Both drive the *default* ``BusDecel-v0`` config (or
+``--env-config FILE``) on the validation seeds 1_000_000 + i
+(:func:`lexbus.training.seeds.validation_seeds`), never the test seeds. Bad arguments (an unknown
+agent, a missing or non-YAML config, ...) print one line and exit with status 2.
 
 Per controller: collisions; *avoidable* collisions, as in the shield's benchmark
 (:func:`lexbus.evaluation.shield_eval.random_policy_benchmark`): for an object or person hit, the
@@ -35,7 +38,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import yaml
 
 import lexbus  # noqa: F401  (registers BusDecel-v0)
 from lexbus.controllers.motion import time_to_grid_point
@@ -246,12 +248,43 @@ def _print(result: Mapping[str, Any]) -> None:
     print("targets:", json.dumps(result["targets"]))
 
 
+def _inputs(args: argparse.Namespace, source: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The env config and the loaded agent(s) ({row name: LoadedAgent}); every bad argument is
+    a one-line ``ValueError`` raised before any episode runs or any file is written."""
+    from lexbus.training import PRETRAINED, load_agent, read_yaml
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.json is not None and args.json.is_dir():
+        raise ValueError(f"--json {str(args.json)!r} is a folder, not a file")
+    env_config: Any = {}
+    if args.env_config is not None:
+        env_config = read_yaml(args.env_config, "--env-config") or {}
+        if not isinstance(env_config, Mapping):
+            raise ValueError(f"--env-config {str(args.env_config)!r}: expected a mapping of "
+                             f"BusDecel-v0 config keys, got {type(env_config).__name__}")
+    try:
+        gym.make("lexbus:BusDecel-v0", config=dict(env_config)).close()
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"--env-config: {err}") from None
+    if source == "all":
+        return dict(env_config), {n: load_agent(n) for n in PRETRAINED}
+    return dict(env_config), {source: load_agent(source, trust=args.trust)}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m lexbus.training.evaluate",
                                      description=__doc__.splitlines()[0])
-    parser.add_argument("agent", help="pretrained name (sac, sac-shield, ppo-shield, imitation, "
-                                      "imitation-shield), a training run folder, or 'all' "
-                                      "(every pretrained agent against one LexMPC run)")
+    parser.add_argument("agent", nargs="?", default=None,
+                        help="pretrained name (sac, sac-shield, ppo-shield, imitation, "
+                             "imitation-shield), a training run folder (needs --trust), or "
+                             "'all' (every pretrained agent against one LexMPC run)")
+    parser.add_argument("--agent", dest="agent_option", default=None, metavar="AGENT",
+                        help="the same as the positional AGENT")
+    parser.add_argument("--trust", action="store_true",
+                        help="load an agent from a path: its SB3 .zip is a pickle, and "
+                             "unpickling runs code (only for files you made or trust; the "
+                             "shipped agents load by name without it)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--env-config", type=Path, default=None,
                         help="YAML/JSON env config (default: BusDecel-v0's default config)")
@@ -259,14 +292,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="drive a shielded agent without its shield")
     parser.add_argument("--json", type=Path, default=None, help="write the result here")
     args = parser.parse_args(argv)
+    if (args.agent is None) == (args.agent_option is None):
+        parser.error("name the agent once (positional AGENT or --agent AGENT)")
+    source = args.agent if args.agent is not None else args.agent_option
     import torch
 
     torch.set_num_threads(1)
-    from lexbus.training import PRETRAINED, load_agent
-
-    env_config = yaml.safe_load(args.env_config.read_text()) if args.env_config else {}
-    if args.agent == "all":
-        many = compare_many({n: load_agent(n) for n in PRETRAINED}, args.episodes, env_config)
+    try:
+        env_config, agents = _inputs(args, source)
+    except ValueError as err:  # bad input: one line, exit status 2, nothing written
+        print(f"{parser.prog}: error: {' '.join(str(err).split())}", file=sys.stderr)
+        return 2
+    if source == "all":
+        many = compare_many(agents, args.episodes, env_config)
         cols = [k for k in many if k not in ("seeds", "lexmpc_strict")]
         keys = ("collisions", "avoidable_collisions", "safety_excess_steps", "mean_speed",
                 "passenger_steps", "passenger_falls", "interventions", "arrived",
@@ -281,10 +319,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(many, indent=1))
         return 0
-    agent = load_agent(args.agent)
+    agent = agents[source]
     mode = None if args.no_shield else agent.shield_mode
     result = compare(agent.policy, args.episodes, env_config, mode, agent.shield_config,
-                     name=args.agent if mode is None else f"{args.agent}+{mode}")
+                     name=source if mode is None else f"{source}+{mode}")
     _print(result)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

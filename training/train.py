@@ -2,10 +2,13 @@
 
     python -m lexbus.training.train --algo sac --shield project --timesteps 100000 --seed 0
     lexbus train --algo ppo --n-envs 2 --config my_ppo.yaml --run-dir runs/ppo
-    lexbus train --algo sac --resume runs/sac/checkpoints/model_50000_steps.zip --timesteps 200000
+    lexbus train --algo sac --resume runs/sac/checkpoints/model_50000_steps.zip --trust \
+        --timesteps 200000
 
-Hyperparameters come from ``training/configs/{algo}.yaml`` (or ``--config FILE``), in
-rl-baselines3-zoo's shape: one section per env id (``BusDecel-v0``) with ``n_timesteps``,
+Hyperparameters come from ``training/configs/{algo}.yaml`` (or ``--config FILE``, read with
+``yaml.safe_load``), modelled on rl-baselines3-zoo's files but not files rl-zoo3 itself reads (the
+lexbus keys below are not SB3 arguments; rl-zoo3's own files are ``training/zoo/{algo}.yml``, see
+:mod:`lexbus.training.zoo`): one section per env id (``BusDecel-v0``) with ``n_timesteps``,
 ``policy``, ``n_envs``, ``normalize`` (VecNormalize: bool or a dict of its arguments),
 ``env_wrapper`` (dotted class names, applied in order), ``policy_kwargs``, ``noise_type`` /
 ``noise_std`` and the algorithm's own arguments; plus lexbus' keys:
@@ -29,6 +32,11 @@ Training resets draw their scenario seeds from 0..999_999
 exact resolved config), ``meta.json`` (seed, git commit, command, versions, wall time),
 ``metrics.json`` (training statistics and the validation report), ``checkpoints/``, ``eval/`` (best
 model, evaluations.npz) and ``tb/`` (TensorBoard, only if tensorboard is installed).
+
+``--resume`` unpickles the checkpoint (and its VecNormalize / replay buffer), and unpickling runs
+code: it needs ``--trust`` (``train(..., trust=True)``). Bad input (a missing config, one that is
+not plain YAML such as a ``!!python`` tag, an unknown key, a missing checkpoint) prints one line
+and exits with status 2 before anything is written.
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ from __future__ import annotations
 import argparse
 import copy
 import importlib
+import importlib.util
 import json
 import math
 import platform
@@ -64,6 +73,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 
 import lexbus  # noqa: F401  (registers BusDecel-v0)
 from lexbus.controllers.shield import MODES, MPCShield
+from lexbus.training import PICKLE_WARNING, UntrustedFileError, read_yaml
 from lexbus.training.agents import algo_class
 from lexbus.training.features import FeatureConfig
 from lexbus.training.seeds import FixedSeeds, TrainSeeds, validation_seeds
@@ -103,7 +113,7 @@ def _safe_eval(text: str) -> Any:
 def load_config(algo: str, path: str | Path | None = None) -> dict[str, Any]:
     """The ``BusDecel-v0`` section of the YAML, with lexbus' defaults filled in and validated."""
     path = Path(path) if path is not None else default_config_path(algo)
-    data = yaml.safe_load(Path(path).read_text())
+    data = read_yaml(path, "config")
     if not isinstance(data, Mapping) or ENV_ID not in data:
         raise ValueError(f"{path}: expected a top-level '{ENV_ID}' section")
     cfg = dict(data[ENV_ID])
@@ -145,7 +155,10 @@ def _wrappers(spec: Any) -> list[Callable[[gym.Env], gym.Env]]:
         module, _, name = str(item).rpartition(".")
         if not module:
             raise ValueError(f"env_wrapper {item!r} must be a dotted class name")
-        cls = getattr(importlib.import_module(module), name)
+        try:
+            cls = getattr(importlib.import_module(module), name)
+        except (ImportError, AttributeError) as err:
+            raise ValueError(f"env_wrapper {item!r}: cannot import it ({err})") from None
         out.append(lambda env, cls=cls, kw=kwargs: cls(env, **kw))
     return out
 
@@ -155,7 +168,7 @@ def make_env(env_config: Mapping[str, Any], shield: Mapping[str, Any],
              wrappers: Any, seeds: Sequence[int] | None = None) -> gym.Env:
     """One env: BusDecel-v0 -> seeds (training range, or the fixed ``seeds``) -> MPCShield (if
     ``shield["mode"]`` is not "none") -> the rl-zoo wrappers -> Monitor."""
-    env: gym.Env = gym.make(f"bus_env:{ENV_ID}", config=dict(env_config))
+    env: gym.Env = gym.make(f"lexbus:{ENV_ID}", config=dict(env_config))
     env = TrainSeeds(env) if seeds is None else FixedSeeds(env, list(seeds))
     if shield["mode"] != "none":
         env = MPCShield(env, mode=shield["mode"],
@@ -266,7 +279,7 @@ def git_commit() -> str | None:
 def agent_spec(algo: str, cfg: Mapping[str, Any], model_file: str,
                vecnorm: VecNormalize | None) -> dict[str, Any]:
     """What :func:`lexbus.training.load_agent` needs to rebuild the deployable policy."""
-    env = gym.make(f"bus_env:{ENV_ID}", config=dict(cfg["env_config"]))
+    env = gym.make(f"lexbus:{ENV_ID}", config=dict(cfg["env_config"]))
     spec: dict[str, Any] = {
         "kind": "sb3", "algo": algo, "model": model_file,
         "feature_config": FeatureConfig.from_env(env).as_dict()
@@ -323,8 +336,11 @@ def build_model(algo: str, cfg: Mapping[str, Any], venv: VecEnv, seed: int,
             kwargs["action_noise"] = OrnsteinUhlenbeckActionNoise(np.zeros(n), std)
         else:
             raise ValueError(f"noise_type must be 'normal' or 'ornstein-uhlenbeck', got {noise!r}")
-    return cls(cfg["policy"], venv, seed=seed, verbose=0, policy_kwargs=dict(pk),
-               tensorboard_log=tensorboard_log, device="cpu", **kwargs)
+    try:
+        return cls(cfg["policy"], venv, seed=seed, verbose=0, policy_kwargs=dict(pk),
+                   tensorboard_log=tensorboard_log, device="cpu", **kwargs)
+    except TypeError as err:  # an unknown key of the section: "got an unexpected keyword ..."
+        raise ValueError(f"config for {algo}: {err}") from None
 
 
 def _sibling(checkpoint: Path, kind: str) -> Path | None:
@@ -339,11 +355,36 @@ def _sibling(checkpoint: Path, kind: str) -> Path | None:
     return cand if cand.is_file() else None
 
 
+def _resume(algo: str, cfg: Mapping[str, Any], ckpt: Path, venv: VecEnv,
+            tb: str | None) -> tuple[Any, VecEnv]:
+    """The model of a (trusted) checkpoint, with its VecNormalize and replay buffer when
+    present; a file that does not load is a ``ValueError``."""
+    store = bool(cfg["shield"]["store_executed_action"]) and cfg["shield"]["mode"] != "none"
+    cls = algo_class(algo, store)
+    try:
+        vn = _sibling(ckpt, "vecnormalize")
+        if vn is not None and isinstance(venv, VecNormalize):
+            venv = VecNormalize.load(str(vn), venv.venv)
+        model = cls.load(str(ckpt), env=venv, device="cpu", tensorboard_log=tb)
+        rb = _sibling(ckpt, "replay_buffer")
+        if rb is not None and hasattr(model, "load_replay_buffer"):
+            model.load_replay_buffer(str(rb))
+    except Exception as err:  # noqa: BLE001  (a corrupt zip, another algo's or env's model, ...)
+        raise ValueError(f"cannot resume from {str(ckpt)!r} with --algo {algo}: "
+                         f"{type(err).__name__}: {err}") from None
+    return model, venv
+
+
 def train(algo: str, cfg: dict[str, Any], *, seed: int = 0, timesteps: int | None = None,
           n_envs: int | None = None, run_dir: str | Path | None = None,
-          resume: str | Path | None = None, progress: bool = True,
+          resume: str | Path | None = None, trust: bool = False, progress: bool = True,
           argv: Sequence[str] | None = None) -> Path:
-    """Train; returns the run folder (see the module docstring for what it holds)."""
+    """Train; returns the run folder (see the module docstring for what it holds).
+
+    ``resume``: a checkpoint ``.zip`` to continue from; it and its VecNormalize / replay buffer
+    files are pickles, so ``trust=True`` is required (:class:`lexbus.training.UntrustedFileError`
+    otherwise). Bad input (config, checkpoint, run folder) is a ``ValueError`` raised before
+    anything is written."""
     t_start = time.perf_counter()
     cfg = copy.deepcopy(cfg)
     if timesteps is not None:
@@ -358,39 +399,49 @@ def train(algo: str, cfg: dict[str, Any], *, seed: int = 0, timesteps: int | Non
         mode = cfg["shield"]["mode"]
         run_dir = Path("runs") / f"{algo}-{mode}-{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
+    if run.exists() and not run.is_dir():
+        raise ValueError(f"run folder {str(run)!r} is a file")
+    if resume is not None:
+        if not Path(resume).is_file():
+            raise ValueError(f"resume checkpoint {str(resume)!r}: no such file")
+        if not trust:
+            raise UntrustedFileError(f"refusing to resume from {str(resume)!r} without trust: "
+                                     f"{PICKLE_WARNING}")
+    for key in ("env_config", "eval_env_config"):  # a bad config fails here, in this process
+        try:
+            gym.make(f"lexbus:{ENV_ID}", config=dict(cfg[key])).close()
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{key}: {err}") from None
+    norm = _normalize_kwargs(cfg["normalize"])
     set_random_seed(seed)
     venv = make_vec_env(cfg, k, seed)
     eval_env = make_vec_env(cfg, 1, seed, seeds=validation_seeds(cfg["eval"]["episodes"]),
                             env_key="eval_env_config") if cfg["eval"]["episodes"] > 0 else None
-    norm = _normalize_kwargs(cfg["normalize"])
     if norm is not None:
         gamma = cfg.get("gamma", 0.99)
-        venv = VecNormalize(venv, gamma=gamma, **norm)
+        try:
+            venv = VecNormalize(venv, gamma=gamma, **norm)
+        except TypeError as err:
+            venv.close()
+            raise ValueError(f"normalize: {err}") from None
         if eval_env is not None:
             eval_env = VecNormalize(eval_env, training=False, norm_reward=False, gamma=gamma,
                                     **{k_: v for k_, v in norm.items() if k_ != "norm_reward"})
-    tb = None
+    tb = str(run / "tb") if importlib.util.find_spec("tensorboard") is not None else None
     try:
-        import tensorboard  # noqa: F401
-
-        tb = str(run / "tb")
-    except ImportError:
+        if resume is not None:
+            model, venv = _resume(algo, cfg, Path(resume), venv, tb)
+        else:
+            model = build_model(algo, cfg, venv, seed, tb)
+    except BaseException:
+        venv.close()
+        if eval_env is not None:
+            eval_env.close()
+        raise
+    run.mkdir(parents=True, exist_ok=True)
+    if tb is None:
         warnings.warn("tensorboard is not installed: no TensorBoard logs "
                       "(pip install tensorboard to get them)", stacklevel=2)
-    if resume is not None:
-        ckpt = Path(resume)
-        store = bool(cfg["shield"]["store_executed_action"]) and cfg["shield"]["mode"] != "none"
-        cls = algo_class(algo, store)
-        vn = _sibling(ckpt, "vecnormalize")
-        if vn is not None and isinstance(venv, VecNormalize):
-            venv = VecNormalize.load(str(vn), venv.venv)
-        model = cls.load(str(ckpt), env=venv, device="cpu", tensorboard_log=tb)
-        rb = _sibling(ckpt, "replay_buffer")
-        if rb is not None and hasattr(model, "load_replay_buffer"):
-            model.load_replay_buffer(str(rb))
-    else:
-        model = build_model(algo, cfg, venv, seed, tb)
     stats = EpisodeStats()
     callbacks: list[BaseCallback] = [stats]
     ck = cfg["checkpoint"]
@@ -437,7 +488,7 @@ def train(algo: str, cfg: dict[str, Any], *, seed: int = 0, timesteps: int | Non
         from lexbus.training import load_agent
         from lexbus.training.evaluate import compare
 
-        agent = load_agent(run)
+        agent = load_agent(run, trust=True)  # the files this run just wrote
         metrics["validation"] = compare(agent.policy, n_final, cfg["eval_env_config"],
                                         agent.shield_mode, agent.shield_config, name=algo)
         metrics["validation"].pop("episodes", None)
@@ -476,11 +527,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--n-envs", type=int, default=None,
                         help="parallel envs; > 1 runs them in subprocesses")
     parser.add_argument("--config", type=Path, default=None,
-                        help="YAML in rl-zoo shape (default: training/configs/ALGO.yaml)")
+                        help="lexbus training YAML (default: training/configs/ALGO.yaml; "
+                             "rl-zoo3's own files are training/zoo/ALGO.yml)")
     parser.add_argument("--run-dir", type=Path, default=None)
     parser.add_argument("--resume", type=Path, default=None,
                         help="a checkpoint .zip to continue from (its VecNormalize and replay "
-                             "buffer files are picked up when present)")
+                             "buffer files are picked up when present); needs --trust")
+    parser.add_argument("--trust", action="store_true",
+                        help="allow --resume to unpickle its files (pickle runs code: only for "
+                             "files you made or trust)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (default 1: the envs need the other cores)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -496,9 +551,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg["shield"]["mode"] = args.shield
         run = train(args.algo, cfg, seed=args.seed, timesteps=args.timesteps,
                     n_envs=args.n_envs, run_dir=args.run_dir, resume=args.resume,
-                    progress=not args.no_progress, argv=argv)
-    except ValueError as err:
-        parser.error(str(err))
+                    trust=args.trust, progress=not args.no_progress, argv=argv)
+    except ValueError as err:  # bad input: one line, exit status 2, nothing written
+        print(f"{parser.prog}: error: {' '.join(str(err).split())}", file=sys.stderr)
+        return 2
     metrics = json.loads((run / "metrics.json").read_text())
     tr = metrics["training"]
     print(f"run folder: {run}")

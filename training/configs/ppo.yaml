@@ -1,4 +1,5 @@
-# PPO on BusDecel-v0, in rl-baselines3-zoo's hyperparameter shape (one section per env id).
+# PPO on BusDecel-v0: lexbus train's config, modelled on rl-baselines3-zoo's
+# files (rl-zoo3's own files: training/zoo/ppo.yml).
 # lexbus keys: env_config, eval_env_config, shield, eval, checkpoint (see training/train.py).
 # store_executed_action does not apply to PPO (on-policy: it must store what it sampled).
 BusDecel-v0:

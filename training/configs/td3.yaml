@@ -1,4 +1,5 @@
-# TD3 on BusDecel-v0, in rl-baselines3-zoo's hyperparameter shape (one section per env id).
+# TD3 on BusDecel-v0: lexbus train's config, modelled on rl-baselines3-zoo's
+# files (rl-zoo3's own files: training/zoo/td3.yml).
 # lexbus keys: env_config, eval_env_config, shield, eval, checkpoint (see training/train.py).
 BusDecel-v0:
   n_timesteps: 100000
