@@ -88,7 +88,6 @@ def test_bus_at_rest_at_a_bus_stop_completes_its_dwell() -> None:
 @pytest.mark.parametrize("kwargs", [{"gap": -50.0}, {"stop_margin": -30.0}])
 @pytest.mark.parametrize("name", ["LexMPC", "WeightedMPC"])
 def test_negative_gap_or_stop_margin_is_rejected(name: str, kwargs: dict) -> None:
-    import lexbus
 
     with pytest.raises(ValueError, match=next(iter(kwargs))):
         getattr(lexbus, name)(**kwargs)
