@@ -34,8 +34,7 @@ Implementation: the iterations of :func:`solve_active_set` and :func:`solve_rank
 run compiled (:mod:`lexbus.controllers.active_set_kernels`, numba), with the factorisation of the
 working rows updated per change (a Householder reflection per added row, Givens rotations per
 removed one); the functions here prepare the working set and the one-sided rows and check
-the input. Measured on 1,000 random states of LexP (10): the chain from ~1.3 ms to ~0.05 ms
-per plan, the slack levels' QPs from ~2.3 ms to ~0.1 ms. :func:`solve_rank_one` stays in
+the input (their cost: docs/performance.md, "Solvers"). :func:`solve_rank_one` stays in
 NumPy (LAPACK per step): it is the reference the tests compare the chain with.
 """
 
@@ -80,9 +79,9 @@ def _independent_rows(C: np.ndarray, candidates: list[tuple[int, int]]) -> list[
 
 
 #: From this many initial working-set candidates on, :func:`solve_active_set` selects and
-#: factors them with one pivoted LAPACK QR (~140 us for 63 rows in 74 variables) instead of a
-#: rank test plus one Householder update per row in the kernel (~470 us): a slack level starts
-#: with every slack row pinned.
+#: factors them with one pivoted LAPACK QR instead of a rank test plus one Householder update
+#: per row in the kernel (the QR is the cheaper of the two for many rows): a slack level
+#: starts with every slack row pinned.
 _LAPACK_FACTOR_ROWS = 16
 _NO_FACTORS = np.zeros((0, 0))
 
@@ -205,7 +204,7 @@ def _memo(cache: dict | None, key: tuple, compute: Callable[[], Any]) -> Any:
 
     For the initial working sets: consecutive solves warm-started with the previous working
     set present the same candidates most of the time, and the selection (and factors) depend
-    on C and the candidates only; a pivoted QR of ~60 rows costs ~100 us, the lookup ~2 us.
+    on C and the candidates only, so a lookup replaces a pivoted QR of ~60 rows.
     """
     if cache is None:
         return compute()

@@ -4,10 +4,9 @@
 
 Why compiled: the chain is ~30 active-set iterations per plan of the paper's LexP (10) on
 n = 10 variables and ~100 one-sided rows. Written with NumPy, each iteration is ~15 array calls
-on vectors of 10 entries plus a LAPACK QR, and the interpreter and call overhead (~45 us per
-iteration, ~1.3 ms per plan, two thirds of a strict plan) dwarf the ~3,000 flops of actual work.
-Compiled by numba (``cache=True``: once per installation, then loaded from ``__pycache__``) the
-whole chain costs tens of microseconds (the slack levels' general QPs, 2-3 ms in NumPy, likewise).
+on vectors of 10 entries plus a LAPACK QR, and the interpreter and call overhead dwarf the
+~3,000 flops of actual work. Compiled by numba (``cache=True``: once per installation, then
+loaded from ``__pycache__``); the timings are in docs/performance.md, "Solvers".
 The algorithm, working-set rules and tolerances are
 exactly those documented in :mod:`lexbus.controllers.active_set`; only the
 factorisation differs in form: the full Q of A_W^T = Q [R; 0] is kept and updated by one

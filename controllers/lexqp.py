@@ -527,8 +527,8 @@ class LexQP:
         accelerations of its continuation are free within the bounds). Which point of the face
         a solve returns depends on the warm start, and in closed loop that point is the next
         step's guess, so an episode's trajectory would depend on the episodes solved before
-        it (measured: an ``MPCShield`` episode replayed after four others differed by up to
-        1.4 m/s^2 in acceleration). Controllers call this at every episode start, so that an
+        it (an ``MPCShield`` episode replayed after four others differed by up to 1.4 m/s^2
+        in acceleration). Controllers call this at every episode start, so that an
         episode replays alike whatever ran before it.
         """
         if self.settings.backend == "daqp":

@@ -318,8 +318,8 @@ class LexMPC(ClosedLoopMPC):
     # ------------------------------------------------------------------ planning
     def _formulation(self, policy: str, intervals: np.ndarray) -> _Formulation:
         # intervals come from interval_grid: all T after the first, so the count and the first
-        # (rounded to 1e-9 s: from the float clock it varies in its last bits) identify them;
-        # a key of 13 rounded NumPy floats cost ~14 us per plan
+        # (rounded to 1e-9 s: from the float clock it varies in its last bits) identify them,
+        # a cheaper key than all 13 rounded intervals
         key = (policy, intervals.size, round(float(intervals[0]), 9), self._accel_bounds,
                self._max_jerk)
         f = self._formulations.get(key)

@@ -26,8 +26,7 @@ does not fit (a hard bound, a jerk limit, a curve speed limit) is simply not cho
 does not depend on the starting point: every level's optimal value is unique and fixed
 before the next one, and the speed levels leave a unique point.
 
-Both functions run compiled (numba): a closed loop tries up to 9 decelerations per plan, ~55 us
-each in Python.
+Both functions run compiled (numba): a closed loop tries up to 9 decelerations per plan.
 """
 
 from __future__ import annotations

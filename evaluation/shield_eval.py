@@ -1,4 +1,4 @@
-"""Benchmarks of issue 4: the shield around a random policy, and defensive driving.
+"""Benchmarks of the shield around a random policy, and of defensive driving (Sec. VII).
 
     python -m lexbus.evaluation.shield_eval shield --episodes 300
     python -m lexbus.evaluation.shield_eval defensive --episodes 100
