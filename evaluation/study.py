@@ -137,15 +137,29 @@ def plan_segments(times: np.ndarray, accel: np.ndarray, v0: float) -> Segments:
     return segs
 
 
-def _first_stop(v: float, a: float, j: float, dur: float) -> float | None:
-    """First tau in [0, dur] with v + a tau + j tau²/2 <= 0 (None: the bus keeps moving)."""
-    if v <= 1e-9:
+def _first_stop(v: float, a: float, j: float, dur: float, tol: float = 1e-6) -> float | None:
+    """First tau in [0, dur] with v + a tau + j tau²/2 <= tol m/s (None: it keeps moving).
+
+    A plan that comes to rest at a grid point touches v = 0 tangentially (a double root), which
+    round-off can turn into no real root: the vertex of the parabola and the interval's end are
+    candidates too."""
+    if v <= tol:
         return 0.0
-    roots = np.roots([0.5 * j, a, v]) if abs(j) > 1e-12 else (
-        np.array([-v / a]) if a < 0 else np.array([]))
-    real = sorted(float(r.real) for r in np.atleast_1d(roots)
-                  if abs(r.imag) < 1e-12 and -1e-12 <= r.real <= dur + 1e-12)
-    return max(real[0], 0.0) if real else None
+    candidates: list[float] = []
+    if abs(j) > 1e-12:
+        disc = a * a - 2.0 * j * v
+        if disc >= 0.0:
+            r = math.sqrt(disc)
+            candidates += [(-a - r) / j, (-a + r) / j]
+        vertex = -a / j
+        if j > 0 and 0.0 <= vertex <= dur and v + a * vertex + 0.5 * j * vertex**2 <= tol:
+            candidates.append(vertex)
+    elif a < 0:
+        candidates.append(-v / a)
+    if v + a * dur + 0.5 * j * dur * dur <= tol:
+        candidates.append(dur)
+    valid = [t for t in candidates if -1e-12 <= t <= dur + 1e-12]
+    return max(min(valid), 0.0) if valid else None
 
 
 def constant_segments(v0: float, distance: float) -> Segments:
