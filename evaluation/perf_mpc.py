@@ -161,6 +161,7 @@ def run_mpc_benchmark(n_states: int = 1000, n_cvxpy: int = 100, seed: int = 0,
     runs = [random_states(n_states, seed + r) for r in range(repeats)]
     states = runs[0]
     rows: list[dict[str, Any]] = list(rows_lex)
+    rows += run_weighted_vs_daqp(n_states * repeats, seed, progress)
     ours: dict[str, tuple[np.ndarray, list[np.ndarray]]] = {}
     makers: list[tuple[str, Any]] = [("strict", lambda: LexMPC("strict")),
                                      ("at_all_cost", lambda: LexMPC("at_all_cost")),
@@ -222,6 +223,94 @@ def run_mpc_benchmark(n_states: int = 1000, n_cvxpy: int = 100, seed: int = 0,
                   f"p99 {np.percentile(ms, 99):8.3f} ms  -> lexbus {row['speedup_vs_cvxpy']:6.1f}x "
                   f"faster{paper}; max |a diff| {diff:.1e} m/s^2; cvxpy failed {failed}/{len(sub)}")
     return rows
+
+
+class BareDaqpWeighted:
+    """QP (11) of a ``WeightedMPC`` (paper grid, its actuator limits and penalty) as one bare
+    warm-started DAQP model: the rescaled QP's vectors from the state (one product),
+    ``update`` and ``solve``; no check, no certificate, no plan (the floor a plan() on DAQP
+    can reach)."""
+
+    def __init__(self, mpc: Any) -> None:
+        import daqp
+
+        from lexbus.controllers.weighted_qp import WeightedQP
+
+        p, s = mpc.params, mpc.settings
+        self.qp = q = WeightedQP(interval_grid(p.T, p.N), p, *mpc.actuator_limits, s.penalty)
+        self.data = np.zeros(q.n_data)
+        self.f, self.bu, self.bl = q.split(self.data)
+        q.fill(q.theta(11.11, 0.0, 11.11, np.full(q.K, 30.0)), self.data)
+        self.model = daqp.Model()
+        self.model.setup(q.H, self.f, q.A, self.bu, self.bl, q.sense)
+        self.model.settings = {"primal_tol": 0.1 * s.primal_tol, "iter_limit": s.iter_limit,
+                               "eps_prox": 0.0}
+
+    def plan(self, speed: float, accel: float, desired_speed: float,
+             obstacle: float) -> np.ndarray:
+        """Accelerations a_1..a_{N-1} of DAQP's solution (unchecked)."""
+        q = self.qp
+        q.fill(q.theta(speed, accel, desired_speed, np.full(q.K, obstacle)), self.data)
+        self.model.update(f=self.f, bupper=self.bu, blower=self.bl)
+        return self.model.solve()[0][: q.n]
+
+
+def run_weighted_vs_daqp(n_states: int = 3000, seed: int = 0,
+                         progress: bool = True) -> list[dict[str, Any]]:
+    """``WeightedMPC().plan()`` for (11) against the bare DAQP solve of the same problem
+    (:class:`BareDaqpWeighted`), interleaved state by state in one run (which goes first
+    alternates); one row with the medians / p99s and the ratios (targets: plan() median
+    <= 1.2x the bare median, plan() p99 <= 4x its own median)."""
+    from lexbus.controllers.weighted import WeightedMPC
+
+    states = random_states(n_states, seed)
+    mpc = WeightedMPC()
+    mpc.plan(11.11, 0.0, 11.11, 30.0)  # the grid's setup outside the timing
+    bare = BareDaqpWeighted(mpc)
+    bare.plan(11.11, 0.0, 11.11, 30.0)
+    ours, floor, statuses = [], [], []
+    worst = 0.0
+    clock = time.perf_counter
+    for i, s in enumerate(states):
+        args = (s.speed, s.accel, s.desired_speed, s.obstacle)
+        if i % 2:
+            t0 = clock()
+            a = bare.plan(*args)
+            t1 = clock()
+            plan = mpc.plan(*args)
+            t2 = clock()
+            ours.append(t2 - t1)
+            floor.append(t1 - t0)
+        else:
+            t0 = clock()
+            plan = mpc.plan(*args)
+            t1 = clock()
+            a = bare.plan(*args)
+            t2 = clock()
+            ours.append(t1 - t0)
+            floor.append(t2 - t1)
+        statuses.append(plan.status)
+        if plan.status != "infeasible":
+            worst = max(worst, float(np.max(np.abs(a - plan.accel[1:-1]))))
+    ms, bare_ms = np.array(ours) * 1e3, np.array(floor) * 1e3
+    med, p99 = float(np.median(ms)), float(np.percentile(ms, 99))
+    row = {"formulation": "weighted", "equation": "(11)",
+           "implementation": "lexbus daqp vs bare daqp", "calls": len(ms), "median_ms": med,
+           "p99_ms": p99, "max_ms": float(ms.max()),
+           "bare_median_ms": float(np.median(bare_ms)),
+           "bare_p99_ms": float(np.percentile(bare_ms, 99)),
+           "median_over_bare": med / float(np.median(bare_ms)), "p99_over_median": p99 / med,
+           "bare_max_accel_difference": worst,
+           "certified": statuses.count("optimal"), "inaccurate": statuses.count("inaccurate"),
+           "fallback": mpc.stats["fallback"]}
+    if progress:
+        print(f"  QP   (11)  plan() median {med:.3f} ms p99 {p99:.3f} ms max {row['max_ms']:.3f} ms"
+              f" | bare DAQP median {row['bare_median_ms']:.3f} ms p99 {row['bare_p99_ms']:.3f} ms"
+              f" | median/bare {row['median_over_bare']:.2f} (target 1.2), p99/median "
+              f"{row['p99_over_median']:.2f} (target 4) | certified {row['certified']} "
+              f"inaccurate {row['inaccurate']} fallback {row['fallback']} | bare DAQP off by up to "
+              f"{worst:.1e} m/s^2")
+    return [row]
 
 
 class BareDaqpLex:

@@ -1,4 +1,4 @@
-"""WeightedMPC: the paper's weighted QP (11) on proxsuite (Sec. V, Fig. 6)."""
+"""WeightedMPC: the paper's weighted QP (11) (Sec. V, Fig. 6): plans, references, fallback."""
 
 from __future__ import annotations
 
@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from weighted_cases import rescaled_clarabel
+from weighted_cases import ENV_BOUNDS, rescaled_clarabel
 
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers import LexMPC, Plan, WeightedMPC
+from lexbus.controllers.daqp_qp import FAILED, INFEASIBLE
 from lexbus.controllers.motion import AffineMotion, interval_grid
 from lexbus.controllers.weighted import WeightedSettings
 
@@ -41,17 +42,19 @@ def check_hard(plan: Plan, params: BusParams = P) -> None:
     assert np.all(plan.comfort_slack >= 0) and np.all(plan.collision_slack >= 0)
 
 
-def test_fig6_matches_reference(mpc: WeightedMPC) -> None:
+def test_fig6_matches_reference() -> None:
     case = reference_case("fig6")
     inp = case["inputs"]
     assert inp["problem"] == "11"
-    for _ in range(2):  # cold solve, then the cached active set
+    mpc = WeightedMPC()
+    for _ in range(2):  # the grid's first solve, then one warm-started from its working set
         plan = mpc.plan(inp["v0"], inp["a0"], inp["vdes"], inp["x_obs"])
         assert plan.status == "optimal" and plan.policy == "weighted"
-        np.testing.assert_allclose(plan.accel[1:], case["a"], atol=1e-3)
-        np.testing.assert_allclose(plan.speed[1:], case["v"], atol=1e-3)
-        np.testing.assert_allclose(plan.position[1:], case["x"], atol=1e-3)
-    assert mpc.stats["region"] >= 1
+        # The reference is exact to ~1e-8 here (its a_7 = 4.4e-8 is 0).
+        np.testing.assert_allclose(plan.accel[1:], case["a"], atol=5e-8, rtol=0)
+        np.testing.assert_allclose(plan.speed[1:], case["v"], atol=5e-8, rtol=0)
+        np.testing.assert_allclose(plan.position[1:], case["x"], atol=5e-8, rtol=0)
+    assert mpc.stats["warm"] == 2 and mpc.stats["cold"] == 0
 
 
 def test_fig6_shorter_stronger_peak_than_fig4(mpc: WeightedMPC) -> None:
@@ -140,37 +143,39 @@ def test_infeasible_state_falls_back_to_least_violating_plan(mpc: WeightedMPC) -
 
 
 def test_solver_failure_gives_finite_fallback_plan(monkeypatch: pytest.MonkeyPatch) -> None:
-    # No region cache: every plan is proxsuite's (a region hit calls no solver at all).
-    mpc = WeightedMPC(settings=WeightedSettings(max_regions=0))
+    mpc = WeightedMPC()
     mpc.plan(11.11, 0.0, 11.11, 30.0)
-    q = mpc._qp(None)
+    grid = mpc._grid(None)
 
-    class Broken:
-        def __init__(self, qp):
-            self._qp = qp
+    def broken(cold: bool = False):
+        return np.full(grid.qp.nz, np.nan), np.zeros(grid.qp.m), FAILED
 
-        def __getattr__(self, name):
-            return getattr(self._qp, name)
-
-        @property
-        def results(self):
-            class Info:
-                pri_res = np.nan
-
-            class R:
-                x = np.full(q.nz, np.nan)
-                y = np.zeros(1)
-                z = np.zeros(q.m)
-                info = Info()
-
-            return R()
-
-    monkeypatch.setattr(q, "qp", Broken(q.qp))
+    monkeypatch.setattr(grid.solver, "solve", broken)
     plan = mpc.plan(11.11, 0.0, 11.11, 30.0)
     assert plan.status == "fallback" and plan.policy == "weighted"
+    assert mpc.stats["fallback"] == 1
     assert np.all(np.isfinite(plan.accel))
     check_hard(plan)
     assert plan.collision_free  # the strict LexMPC (10) still avoids the obstacle
+
+
+def test_unchecked_result_meeting_the_hard_constraints_is_inaccurate(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # A solver result whose multipliers are lost fails the check; it still meets the hard
+    # constraints, so it is returned as "inaccurate" rather than replaced by the fallback.
+    mpc = WeightedMPC()
+    ref = mpc.plan(9.0, -0.5, 11.11, 25.0)
+    grid = mpc._grid(None)
+    solve = grid.solver.solve
+
+    def no_multipliers(cold: bool = False):
+        z, lam, status = solve(cold)
+        return z, np.zeros_like(lam), status
+
+    monkeypatch.setattr(grid.solver, "solve", no_multipliers)
+    plan = mpc.plan(9.0, -0.5, 11.11, 25.0)
+    assert plan.status == "inaccurate" and mpc.stats["unchecked"] == 1
+    np.testing.assert_allclose(plan.accel, ref.accel, atol=1e-9)
 
 
 def test_bad_input() -> None:
@@ -181,6 +186,12 @@ def test_bad_input() -> None:
         mpc.plan(5.0, 0.0, 11.11, float("inf"))
     with pytest.raises(ValueError, match="penalty"):
         WeightedSettings(penalty=-1.0)
+    with pytest.raises(ValueError, match="backend"):
+        WeightedSettings(backend="osqp")
+    with pytest.raises(ValueError, match="max_grids"):
+        WeightedSettings(max_grids=0)
+    with pytest.raises(ValueError, match="iter_limit"):
+        WeightedSettings(iter_limit=True)
     with pytest.raises(ValueError, match="predict needs an env"):
         mpc.predict(np.zeros(3))
 
@@ -278,11 +289,10 @@ def test_against_clarabel() -> None:
 
 # ---------------------------------------------------------------------------------------------
 # States that were slow in closed loop (evaluation.benchmark, paper / sudden-obstacle /
-# red-light suites): proxsuite needed 10^3-10^4 iterations there (0.1-1.5 s), and the exact
-# polishing by the active-set method (controllers.weighted_polish) now finishes them. The plans
-# must be the minimisers of the QP itself: checked against Clarabel on the same rescaled QP.
+# red-light suites; degenerate: at rest at or creeping to a stop line, many rows met at once)
+# and short first intervals of the absolute-time grid. The plans must be the minimisers of the
+# QP itself: checked against Clarabel on the same rescaled QP.
 
-ENV_BOUNDS = ((-6.5, 1.5), 10.0)  # accel bounds (m/s^2) and jerk bound (m/s^3) of the env
 SLOW_STATES = [  # (v0, a0, vdes, obstacle, first_interval)
     (0.0, 0.0, 11.11, 0.0, None),  # at rest at the stop line
     (0.0, 0.0036, 11.11, 0.0, None),
@@ -296,22 +306,22 @@ SLOW_STATES = [  # (v0, a0, vdes, obstacle, first_interval)
     (11.11, 0.0, 11.11, 99.52, 0.6),  # short first intervals of the absolute-time grid
     (11.092, -0.043, 11.11, 98.99, 0.9),
     (10.691, 0.948, 11.11, 99.06, 0.1),
-    (7.78, -3.7, 11.11, 10.25, 0.4),
+    (7.78, -3.7, 11.11, 10.25, 0.4),  # a degenerate vertex: the test over every row met
 ]
 
 
-def _env_mpc() -> WeightedMPC:
-    mpc = WeightedMPC()
-    mpc._accel_bounds, mpc._max_jerk = ENV_BOUNDS  # as bound to BusDecel-v0
+def _env_mpc(**kwargs) -> WeightedMPC:
+    mpc = WeightedMPC(**kwargs)
+    mpc.set_actuator_limits(*ENV_BOUNDS)  # as bound to BusDecel-v0
     return mpc
 
 
 def _objective(q, th: np.ndarray, z: np.ndarray) -> float:
-    g = q.vectors(th)[0]
-    return float(0.5 * z @ q.H @ z + g @ z)
+    f = q.vectors(th)[0]
+    return float(0.5 * z @ q.H @ z + f @ z)
 
 
-def _plan_z(q, plan: Plan) -> np.ndarray:
+def _plan_z(plan: Plan) -> np.ndarray:
     """z = (u, s, w) of a plan: accelerations a_1..a_{K-1}, their excesses, the overlaps."""
     return np.concatenate([plan.accel[1:-1], plan.comfort_slack, plan.collision_slack])
 
@@ -324,69 +334,58 @@ def test_slow_closed_loop_states_are_exact_minimisers(state: tuple) -> None:
     v0, a0, vdes, obstacle, first = state
     mpc = _env_mpc()
     plan = mpc.plan(v0, a0, vdes, obstacle, first_interval=first)
-    # "inaccurate": the plan is the rescaled QP's minimiser but not certified for (11)'s
-    # alpha (at (7.78, -3.7) the speed terms' trade-off exceeds the exact-penalty margin).
-    # The stop-line states are certified.
-    assert plan.status == "optimal" if obstacle < 20.0 and a0 > -3.0 else plan.status in (
-        "optimal", "inaccurate")
+    assert plan.status == "optimal"  # each certified for (11) (as before, measured)
     check_hard(plan)
     assert np.max(plan.accel[1:-1]) <= ENV_BOUNDS[0][1] + TOL
-    q = mpc._qp(first)
+    q = mpc._grid(first).qp
     th = q.theta(v0, a0, vdes, plan.obstacle)
     status, zc = rescaled_clarabel(cp, q, th)
     assert status in ("optimal", "optimal_inaccurate")
-    np.testing.assert_allclose(plan.accel[1:-1], zc[: q.n], atol=1e-6)
+    np.testing.assert_allclose(plan.accel[1:-1], zc[: q.n], atol=1e-8)
     # no feasible point does better (Clarabel's is feasible to ~1e-9)
-    z = _plan_z(q, plan)
+    z = _plan_z(plan)
     assert _objective(q, th, z) <= _objective(q, th, zc) + 1e-6 * (1.0 + abs(_objective(q, th, zc)))
-    # The active set found is cached (its region is valid to 1e-7 at its own theta): the same
-    # state again is a region hit, the same plan (the region's affine map reproduces the
-    # active-set point to round-off, ~1e-9). proxsuite's iterates differ between processes in
-    # the last bits (memory alignment; seen as -2.62993197278912 vs -2.6299319727891137 m/s^2
-    # at (7.78, -3.7)), and the basis the polish ends with, hence whether the KKT map meets
-    # its rows at theta within region_tol = 1e-9 (seen: -3.9e-10 or -1.4e-9 at (2.5064,
-    # -1.23)), is decided on them: then the second call takes the polish again. Either way
-    # it must give the same plan.
-    regions = q.regions
-    margins = [float((regions.W[r] @ th).min()) for r in range(regions.count)]
-    assert margins and max(margins) >= -1e-7
-    hits = mpc.stats["region"]
+    # The same state again, warm-started from its own working set: the same plan.
     again = mpc.plan(v0, a0, vdes, obstacle, first_interval=first)
-    if max(margins) >= -mpc.settings.region_tol:  # a region that holds at theta is found
-        assert mpc.stats["region"] == hits + 1
-    np.testing.assert_allclose(again.accel, plan.accel, atol=1e-7)
+    assert again.status == "optimal"
+    np.testing.assert_allclose(again.accel, plan.accel, atol=1e-12)
 
 
-def test_polish_from_any_guess_reaches_the_minimiser() -> None:
-    # The elastic active-set polish needs no feasible start: from zeros, from a far point and
-    # with wrong multiplier hints it ends at the plan of the full solve.
-    rng = np.random.default_rng(7)
-    for v0, a0, vdes, obstacle, first in SLOW_STATES[::3]:
-        mpc = _env_mpc()
-        plan = mpc.plan(v0, a0, vdes, obstacle, first_interval=first)
-        q = mpc._qp(first)
-        th = q.theta(v0, a0, vdes, plan.obstacle)
-        g, b, l, u = q.vectors(th)
-        for guess, dual in ((np.zeros(q.nz), np.zeros(q.m)),
-                            (rng.normal(0.0, 3.0, q.nz), rng.normal(0.0, 1e5, q.m))):
-            out = q.polisher.solve(guess, dual, g, b, l, u, max_iter=300)
-            assert out is not None and not q.polisher.infeasible
-            z, rows, upper = out
-            np.testing.assert_allclose(z[: q.n], plan.accel[1:-1], atol=1e-7)
-            assert q._feasible(z, b, l, u, tol=1e-9)
-            assert len(rows) == len(upper) and all(0 <= i < q.m for i in rows)
-
-
-def test_polish_detects_infeasible_hard_set() -> None:
-    # 0.1 m/s while braking at 3 m/s^2: the elastic variable cannot reach 0.
+def test_infeasible_hard_set_is_detected_and_falls_back() -> None:
+    # 0.1 m/s while braking at 3 m/s^2: DAQP proves the hard set empty (warm, then cold) and
+    # the plan is the strict LexMPC's least-violating one.
     mpc = WeightedMPC()
+    mpc.plan(2.0, -0.5, 11.11, 30.0)
+    grid = mpc._grid(None)
+    grid.qp.fill(grid.qp.theta(0.1, -3.0, 11.11, np.full(grid.qp.K, 30.0)), grid.solver.data)
+    assert grid.solver.solve()[2] == INFEASIBLE
     plan = mpc.plan(0.1, -3.0, 11.11, 30.0)
+    assert plan.status == "infeasible" and mpc.stats["fallback"] == 1
+    ref = LexMPC("strict").plan(0.1, -3.0, 11.11, 30.0)
+    np.testing.assert_allclose(plan.accel, ref.accel, atol=1e-9)
+
+
+def test_fallback_plans_within_the_actuator_limits() -> None:
+    # The fallback is set up with the controller's actuator limits (also when they change).
+    mpc = WeightedMPC()
+    mpc.plan(0.1, -3.0, 11.11, 30.0)
+    assert mpc._fallback.actuator_limits == (None, None)
+    mpc.set_actuator_limits(*ENV_BOUNDS)
+    plan = mpc.plan(0.09, -1.2, 11.11, 63.0, first_interval=0.9)  # needs > 10 m/s^3
     assert plan.status == "infeasible"
-    q = mpc._qp(None)
-    th = q.theta(0.1, -3.0, 11.11, plan.obstacle)
-    g, b, l, u = q.vectors(th)
-    assert q.polisher.solve(np.zeros(q.nz), np.zeros(q.m), g, b, l, u, max_iter=300) is None
-    assert q.polisher.infeasible
+    assert mpc._fallback.actuator_limits == ENV_BOUNDS
+
+
+def test_obstacle_at_zero_distance() -> None:
+    mpc = _env_mpc()
+    rest = mpc.plan(0.0, 0.0, 11.11, 0.0)  # at rest on the stop line: stays
+    assert rest.status == "optimal"
+    np.testing.assert_allclose(rest.accel, 0.0, atol=1e-12)
+    np.testing.assert_allclose(rest.position, 0.0, atol=1e-12)
+    moving = mpc.plan(3.0, 0.0, 11.11, 0.0)  # moving: the overlap w is minimised, |a| <= a_max
+    assert moving.status == "optimal" and not moving.collision_free
+    check_hard(moving)
+    assert moving.accel[1] < -P.comfort_accel - 2.0  # braking hard at once
 
 
 @settings(max_examples=25, deadline=None)
@@ -404,7 +403,7 @@ def test_near_stop_states_match_clarabel(v0: float, a0: float, gap: float,
         pytest.skip("Clarabel not installed")
     mpc = _env_mpc()
     plan = mpc.plan(v0, a0, 11.11, gap, first_interval=first)
-    q = mpc._qp(first)
+    q = mpc._grid(first).qp
     th = q.theta(v0, a0, 11.11, plan.obstacle)
     status, zc = rescaled_clarabel(cp, q, th)
     if status not in ("optimal", "optimal_inaccurate"):
@@ -414,15 +413,19 @@ def test_near_stop_states_match_clarabel(v0: float, a0: float, gap: float,
     check_hard(plan)
     np.testing.assert_allclose(plan.accel[1:-1], zc[: q.n], atol=1e-6)
     if plan.status == "optimal":  # certified: also the minimiser at 100x the penalty
-        g, b, l, u = q.vectors(th)
-        zp = _plan_z(q, plan)
-        assert q.polisher.stays_optimal(zp, [], [], g + 99.0 * q.dg, b, l, u, 300, tol=1e-6)
+        big = _env_mpc(settings=WeightedSettings(penalty=1e7))
+        np.testing.assert_allclose(
+            big.plan(v0, a0, 11.11, gap, first_interval=first).accel, plan.accel, atol=1e-6)
 
 
-def test_settings_of_the_polish() -> None:
-    with pytest.raises(ValueError, match="polish_max_iter"):
-        WeightedSettings(polish_max_iter=-1)
-    with pytest.raises(ValueError, match="elastic"):
-        WeightedSettings(elastic=0.0)
-    with pytest.raises(ValueError, match="iteration bounds"):
-        WeightedSettings(polish_max_iter=0)
+def test_uncertified_plans_differ_at_the_papers_penalty() -> None:
+    # 2 m from a stop line at 2 m/s, first interval 0.5 s: the rescaled QP's minimiser
+    # (alpha' = 1e5) is not (11)'s (~0.3 m/s^2 apart, Clarabel on (11) agrees); the certificate
+    # sees it, while at alpha' = 1e7 the plan is certified.
+    for a0 in (-0.5, 0.0, 0.5):
+        plan = WeightedMPC().plan(2.0, a0, 11.11, stop_line=2.0, first_interval=0.5)
+        big = WeightedMPC(settings=WeightedSettings(penalty=1e7)).plan(
+            2.0, a0, 11.11, stop_line=2.0, first_interval=0.5)
+        assert plan.status == "inaccurate" and big.status == "optimal"
+        assert np.max(np.abs(plan.accel - big.accel)) > 0.1
+        check_hard(plan)
