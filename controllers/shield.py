@@ -55,6 +55,44 @@ subtracted from the reward when the shield acts.
 A random policy with and without the shield is benchmarked by
 :func:`lexbus.evaluation.shield_eval.random_policy_benchmark`
 (``python -m lexbus.evaluation.shield_eval shield``).
+
+Composition with wrappers: it protects or it refuses, it never runs unprotected
+(``tests/test_shield_composition.py`` checks every case below).
+
+* **The true world.** The shield judges the state the base env (``env.unwrapped``) is in, never
+  what a wrapper made of the observation: after every reset and step it reads the base env's
+  own observation and its float64 time, speed and acceleration (:func:`read_true_state`:
+  ``env.unwrapped.true_state()`` when the env has it, else the base env's observation function
+  ``_observe()``, its step count x ``dt`` and its ``dynamics``, which equal ``info["time"]``,
+  ``info["speed"]`` and ``info["accel"]`` exactly). Only when every wrapper in between is one
+  known to hand the base env's observation and info through untouched (``gym.make``'s
+  ``OrderEnforcing`` and ``PassiveEnvChecker``, ``TimeLimit``, ``RecordEpisodeStatistics``,
+  SB3's ``Monitor``) does it take the returned ones, which are then the same objects, and save
+  the second read. So observation wrappers inside the shield (``NormalizeObservation``,
+  ``FlattenObservation``, ``FrameStackObservation``, ``BusFeatures``, any
+  ``gym.ObservationWrapper``) only change what the shield *returns* to the policy.
+* **The true action units.** The shield decides in the base env's units (normalised jerk, x
+  ``max_jerk``) and sees through the action transforms between itself and the base env
+  (:class:`ActionChain`): ``RescaleAction`` (affine, inverted exactly; checked at construction
+  against the spaces) and ``ClipAction`` (the identity on the base env's range, which must be
+  representable through it: checked at construction, a ``ValueError`` naming the wrapper
+  otherwise). The policy's action is mapped down through the wrappers' own functions before it
+  is judged, the safe action mapped back up (and checked to map down to itself) before it is
+  passed on; ``policy_action``, ``executed_action`` and ``shield_correction`` in ``info`` are in
+  the shield's own action space (the policy's). Any other ``gym.ActionWrapper``, and any wrapper
+  whose ``step`` is not one known to pass the action on unchanged and step the env exactly once
+  (gymnasium's ``Wrapper``, ``ObservationWrapper``, ``RewardWrapper`` and its common
+  bookkeeping wrappers, SB3's ``Monitor``, another ``MPCShield``, which only ever replaces an
+  action by one it judged safe on the true world), is refused at construction with a
+  ``TypeError`` naming it: the shield could not know what the env executes (e.g.
+  ``RepeatAction``, ``StickyAction``, ``TransformAction``, ``Autoreset``). Wrappers that only
+  change ``reset`` (``TrainSeeds``) are fine: the state is read after every reset.
+* **Wrappers outside the shield** (any of the above, vector envs of shielded envs: gymnasium's
+  ``SyncVectorEnv``, SB3's ``DummyVecEnv`` / ``SubprocVecEnv``, rl-zoo3's ``env_wrapper`` entries
+  after it) only see the shielded env: a gymnasium wrapper reaches the env through its
+  ``env.step``, which is the shield's, so whatever it does to the action happens before the
+  shield judges it, and whatever it does to the observation after. (Python cannot stop code
+  that calls ``env.unwrapped.step`` directly; no gymnasium, SB3 or rl-zoo3 wrapper does.)
 """
 
 from __future__ import annotations
@@ -67,6 +105,7 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import wrappers as gym_wrappers
 
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers.closed_loop import ROUND_OFF_JERK
@@ -331,8 +370,270 @@ class _Continuation:
         return np.interp(t, self.times, self.accel, right=0.0)
 
 
+# ------------------------------------------------------------------ composition with wrappers
+def _known(*names: str) -> tuple[type, ...]:
+    """The gymnasium wrapper classes of these names (those this gymnasium version has)."""
+    return tuple(c for c in (getattr(gym_wrappers, n, None) for n in names) if c is not None)
+
+
+#: Owners of a ``step`` that hands the action to the inner env unchanged and steps it exactly
+#: once (the base classes, and gymnasium wrappers that only add bookkeeping around it).
+_PASSING_STEPS: tuple[type, ...] = (gym.Wrapper, gym.ObservationWrapper, gym.RewardWrapper) + \
+    _known("TimeLimit", "OrderEnforcing", "PassiveEnvChecker", "RecordEpisodeStatistics",
+           "FrameStackObservation", "TimeAwareObservation", "NormalizeReward", "RecordVideo",
+           "RenderCollection", "HumanRendering")
+#: The same, named (not imported: the controllers do not depend on stable-baselines3).
+_PASSING_STEP_NAMES = ("stable_baselines3.common.monitor.Monitor",)
+#: Wrappers that return the inner env's observation and info objects as they are (adding keys
+#: at most): with only these in between, the shield takes what its ``env.step`` returns.
+_IDENTITY_OBSERVATION: tuple[type, ...] = _known("TimeLimit", "OrderEnforcing",
+                                                 "PassiveEnvChecker", "RecordEpisodeStatistics")
+_IDENTITY_OBSERVATION_NAMES = ("stable_baselines3.common.monitor.Monitor",)
+_RESCALE = getattr(gym_wrappers, "RescaleAction", None)
+_CLIP = getattr(gym_wrappers, "ClipAction", None)
+#: Tolerance of the action round trip (normalised units: 1e-5 x max_jerk x dt ~ 1e-5 m/s^2).
+ACTION_ROUND_TRIP_TOLERANCE = 1e-5
+
+
+def _qualname(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def _owner(cls: type, method: str) -> type | None:
+    """The class of ``cls.__mro__`` that defines ``method``."""
+    return next((k for k in cls.__mro__ if method in vars(k)), None)
+
+
+def _describe(w: Any) -> str:
+    return f"{type(w).__name__} ({_qualname(type(w))})"
+
+
+def _is_unmodified(w: gym.Env, cls: type, methods: tuple[str, ...]) -> bool:
+    """``w``'s ``methods`` are those of ``cls`` (no subclass or instance overrides them)."""
+    return all(method not in vars(w) and _owner(type(w), method) is _owner(cls, method)
+               for method in methods)
+
+
+def _box_1(space: Any, what: str) -> tuple[float, float]:
+    if not isinstance(space, gym.spaces.Box) or space.shape != (1,):
+        raise TypeError(f"MPCShield needs a Box action space of shape (1,) {what}, got {space}")
+    return float(space.low[0]), float(space.high[0])
+
+
+@dataclass
+class _ActionLink:
+    """One action transform between the shield and the base env: ``kind`` "rescale" (the affine
+    map of the wrapper's space [out_lo, out_hi] onto its inner env's [in_lo, in_hi]) or "clip"
+    (clipping to the inner env's space, read at call time as the wrapper does)."""
+
+    wrapper: gym.ActionWrapper
+    kind: str
+    out_lo: float = 0.0
+    out_hi: float = 0.0
+    in_lo: float = 0.0
+    in_hi: float = 0.0
+
+
+class ActionChain:
+    """The action transforms between an :class:`MPCShield` and its base env, outermost first.
+
+    :meth:`to_env` maps an action of the shield's action space to the base env's action through
+    the wrappers' own ``action`` functions (exactly what the env will receive); :meth:`from_env`
+    maps a base env action back up (the inverse of each transform) and checks that it maps down
+    to itself. Empty (``identity``) when no action wrapper sits in between.
+    """
+
+    def __init__(self, links: list[_ActionLink], env_range: tuple[float, float]) -> None:
+        self.links = links
+        self.identity = not links
+        self.env_range = env_range
+
+    @classmethod
+    def between(cls, env: gym.Env, base: gym.Env) -> ActionChain:
+        """The chain from ``env`` down to ``base``; ``TypeError`` naming a wrapper the shield
+        cannot see through, ``ValueError`` if the base env's action range is not representable
+        through one (see the module docstring, "Composition with wrappers")."""
+        links: list[_ActionLink] = []
+        w: Any = env
+        while w is not base:
+            if not isinstance(w, gym.Wrapper):
+                raise TypeError(f"MPCShield cannot see through {_describe(w)}: not a "
+                                f"gymnasium.Wrapper, yet between the shield and env.unwrapped")
+            if "step" in vars(w) or "action" in vars(w):
+                raise TypeError(f"MPCShield cannot see through {_describe(w)}: its step or "
+                                f"action is replaced on the instance")
+            if isinstance(w, gym.ActionWrapper):
+                links.append(cls._link(w))
+            else:
+                owner = _owner(type(w), "step")
+                if not (owner in _PASSING_STEPS or owner is MPCShield
+                        or (owner is not None and _qualname(owner) in _PASSING_STEP_NAMES)):
+                    raise TypeError(
+                        f"MPCShield cannot see through {_describe(w)} between itself and the env: "
+                        f"its step ({owner.__name__ if owner else '?'}.step) may change the "
+                        f"action or how often the env is stepped. Put it outside the shield "
+                        f"(wrap MPCShield(env) in it)")
+            w = w.env
+        env_range = _box_1(base.action_space, "on the env")
+        chain = cls(links, env_range)
+        chain._check_representable()
+        return chain
+
+    @staticmethod
+    def _link(w: gym.ActionWrapper) -> _ActionLink:
+        methods = ("step", "action")
+        hint = ("Put it outside the shield (wrap MPCShield(env) in it), or use RescaleAction / "
+                "ClipAction, which the shield inverts")
+        if _RESCALE is not None and isinstance(w, _RESCALE) \
+                and _is_unmodified(w, _RESCALE, methods):
+            out_lo, out_hi = _box_1(w.action_space, f"on {_describe(w)}")
+            in_lo, in_hi = _box_1(w.env.action_space, f"inside {_describe(w)}")
+            link = _ActionLink(w, "rescale", out_lo, out_hi, in_lo, in_hi)
+            # see through it: its function must be the affine map of the spaces
+            probe = np.linspace(out_lo, out_hi, 5)
+            want = in_lo + (probe - out_lo) * (in_hi - in_lo) / (out_hi - out_lo)
+            got = [float(np.asarray(w.action(np.array([x], dtype=w.action_space.dtype)))
+                         .reshape(-1)[0]) for x in probe]
+            scale = max(1.0, abs(in_lo), abs(in_hi))
+            if not np.allclose(got, want, rtol=0.0, atol=1e-5 * scale):
+                raise TypeError(f"MPCShield cannot see through {_describe(w)}: its action "
+                                f"function is not the affine map of {w.action_space} onto "
+                                f"{w.env.action_space}. {hint}")
+            return link
+        if _CLIP is not None and isinstance(w, _CLIP) and _is_unmodified(w, _CLIP, methods):
+            in_lo, in_hi = _box_1(w.env.action_space, f"inside {_describe(w)}")
+            # see through it: its function must clip to its inner env's space
+            width = max(in_hi - in_lo, 1.0)
+            probe = [in_lo - width, in_lo, 0.5 * (in_lo + in_hi), in_hi, in_hi + width]
+            got = [float(np.asarray(w.action(np.array([x], dtype=w.env.action_space.dtype)))
+                         .reshape(-1)[0]) for x in probe]
+            if not np.allclose(got, np.clip(probe, in_lo, in_hi), rtol=0.0, atol=1e-6 * width):
+                raise TypeError(f"MPCShield cannot see through {_describe(w)}: its action "
+                                f"function does not clip to {w.env.action_space}. {hint}")
+            return _ActionLink(w, "clip")
+        raise TypeError(f"MPCShield cannot see through the action wrapper {_describe(w)} between "
+                        f"itself and the env: it would not know which action the env executes. "
+                        f"{hint}")
+
+    def _check_representable(self) -> None:
+        """The base env's whole action range must map back up through every transform (a
+        ``ClipAction`` must not cut it): else some safe action could not be passed on."""
+        lo, hi = self.env_range
+        for link in reversed(self.links):
+            if link.kind == "rescale":
+                lo, hi = self._up(link, lo), self._up(link, hi)
+            else:
+                c_lo, c_hi = _box_1(link.wrapper.env.action_space, "inside ClipAction")
+                tol = ACTION_ROUND_TRIP_TOLERANCE * max(1.0, abs(c_lo), abs(c_hi))
+                if lo < c_lo - tol or hi > c_hi + tol:
+                    raise ValueError(
+                        f"MPCShield cannot pass every safe action through "
+                        f"{_describe(link.wrapper)}: the env's action range "
+                        f"{self.env_range} is [{lo:g}, {hi:g}] there, but it clips to "
+                        f"[{c_lo:g}, {c_hi:g}]")
+
+    @staticmethod
+    def _up(link: _ActionLink, x: float) -> float:
+        return link.out_lo + (x - link.in_lo) * (link.out_hi - link.out_lo) \
+            / (link.in_hi - link.in_lo)
+
+    def to_env(self, act: np.ndarray) -> np.ndarray:
+        """The base env's action (float32 (1,)) for an action of the shield's action space."""
+        x: Any = act
+        for link in self.links:
+            x = link.wrapper.action(x)
+        return np.asarray(x, dtype=np.float32).reshape(-1)
+
+    def from_env(self, env_action: np.ndarray) -> np.ndarray:
+        """An action of the shield's action space (float32 (1,)) that the wrappers map to the
+        base env's ``env_action``; RuntimeError if none does (never passes on another one)."""
+        if self.identity:
+            return env_action
+        x = float(env_action[0])
+        for link in reversed(self.links):
+            if link.kind == "rescale":
+                x = self._up(link, x)
+        lo, hi = self.env_range
+        want = min(max(float(env_action[0]), lo), hi)
+        # float32 round-off: of x and its 3 neighbours each side, the one the env receives
+        # closest to (as a rule exactly the action the shield decided)
+        best = np.array([x], dtype=np.float32)
+        got = float(self.to_env(best)[0])
+        if got != want:
+            for step in range(-3, 4):
+                cand = np.array([np.float32(x)], dtype=np.float32)
+                for _ in range(abs(step)):
+                    cand = np.nextafter(cand, np.float32(np.inf if step > 0 else -np.inf))
+                arrives = float(self.to_env(cand)[0])
+                if abs(arrives - want) < abs(got - want):
+                    best, got = cand, arrives
+        if not abs(got - want) <= ACTION_ROUND_TRIP_TOLERANCE:
+            raise RuntimeError(f"MPCShield cannot pass the safe action {want!r} through "
+                               f"{', '.join(_describe(k.wrapper) for k in self.links)}: it "
+                               f"arrives as {got!r}")
+        return best
+
+
+def observation_passes_through(env: gym.Env, base: gym.Env) -> bool:
+    """True when every wrapper from ``env`` down to ``base`` returns its inner env's observation
+    and info as they are (exact classes only: a subclass may change them)."""
+    w: Any = env
+    while w is not base:
+        cls = type(w)
+        if not (cls in _IDENTITY_OBSERVATION or _qualname(cls) in _IDENTITY_OBSERVATION_NAMES) \
+                or vars(w).keys() & {"step", "reset", "observation"}:
+            return False
+        w = w.env
+    return True
+
+
+#: What the fallback of :func:`read_true_state` reads of the base env.
+_FALLBACK_ATTRS = ("_observe", "_steps", "dt", "dynamics")
+
+
+def true_state_reader(base: gym.Env) -> Any:
+    """``read(base) -> (observation, time, speed, accel)`` for this base env: its public
+    ``true_state()`` if it has one, else the fallback on its own observation function; TypeError
+    if it has neither."""
+    if callable(getattr(base, "true_state", None)):
+        return _public_true_state
+    missing = [a for a in _FALLBACK_ATTRS if not hasattr(base, a)]
+    if missing:
+        raise TypeError(f"MPCShield reads the true world from env.unwrapped.true_state(), or "
+                        f"(fallback) from its {', '.join(_FALLBACK_ATTRS)}; "
+                        f"{type(base).__name__} has no true_state() and lacks "
+                        f"{', '.join(missing)}")
+    return _fallback_true_state
+
+
+def _public_true_state(base: Any) -> tuple[np.ndarray, float, float, float]:
+    obs, t, v, a = base.true_state()
+    return np.asarray(obs), float(t), float(v), float(a)
+
+
+def _fallback_true_state(base: Any) -> tuple[np.ndarray, float, float, float]:
+    """FALLBACK until the env has ``true_state()``: the base env's own observation function and
+    its float64 clock and dynamics, as ``BusDecelEnv`` / ``BusTrafficEnv`` compute
+    ``info["time"]`` (step count x dt), ``info["speed"]`` and ``info["accel"]``."""
+    dyn = base.dynamics
+    return base._observe(), float(base._steps * base.dt), float(dyn.speed), float(dyn.accel)
+
+
+def read_true_state(env: gym.Env) -> tuple[np.ndarray, float, float, float]:
+    """(observation, time s, speed m/s, accel m/s^2) of ``env.unwrapped`` as it is now: the
+    observation its own ``step`` / ``reset`` returned (float32, its ``observation_fields``) and
+    the float64 state of its ``info``, whatever wrappers ``env`` has."""
+    base = env.unwrapped
+    return true_state_reader(base)(base)
+
+
 class MPCShield(gym.Wrapper):
     """Let any policy drive ``BusDecel-v0`` and change its action only when needed (Sec. IV).
+
+    It judges the true world (``env.unwrapped``'s own observation and state) and acts in the
+    base env's action units, whatever wrappers sit between it and the base env; a wrapper it
+    cannot see through is refused at construction (module docstring, "Composition with
+    wrappers").
 
     Args:
         env: the env (``gym.make("lexbus:BusDecel-v0", ...)``, possibly wrapped).
@@ -340,11 +641,22 @@ class MPCShield(gym.Wrapper):
         params: the bus constants (default: the env's).
         config: a :class:`ShieldConfig` or a dict of its fields; keyword overrides win.
         **overrides: fields of :class:`ShieldConfig`.
+
+    Raises:
+        TypeError: ``env`` is not a gymnasium env, a wrapper between the shield and the base
+            env may change the action in a way the shield cannot invert (named in the message),
+            or the base env offers no way to read its true state behind an observation wrapper
+            (:func:`true_state_reader`).
+        ValueError: a bad config, an env that is not a lexbus bus env, or an action wrapper
+            (``ClipAction``) through which some safe action cannot be passed on.
     """
 
     def __init__(self, env: gym.Env, mode: str = "project", params: BusParams | None = None,
                  config: ShieldConfig | Mapping[str, Any] | None = None,
                  **overrides: Any) -> None:
+        if not isinstance(env, gym.Env):
+            raise TypeError(f"MPCShield wraps one gymnasium env, got {type(env).__name__}; for "
+                            f"a vector env, shield each env (a vector env of MPCShield(env))")
         super().__init__(env)
         if isinstance(config, ShieldConfig):
             cfg = replace(config, mode=mode, **overrides) if (overrides or mode != config.mode) \
@@ -361,6 +673,13 @@ class MPCShield(gym.Wrapper):
         for attr in ("observation_fields", "config", "limits", "params"):
             if not hasattr(base, attr):
                 raise ValueError(f"MPCShield needs a BusDecel-v0 env (missing {attr!r})")
+        self._base = base
+        # what a wrapper in between does to the observation is never read (the base env's own
+        # is, unless they hand it through as it is); its action transforms are inverted, or the
+        # wrapper refused, here
+        self.action_chain = ActionChain.between(env, base)
+        self._observation_passes = observation_passes_through(env, base)
+        self._true_state = None if self._observation_passes else true_state_reader(base)
         self.params = params or base.params
         self._index = {name: i for i, name in enumerate(base.observation_fields)}
         self.dt = float(base.config["dt"])
@@ -428,11 +747,18 @@ class MPCShield(gym.Wrapper):
         return bound
 
     def policy_target(self, action: Any) -> tuple[float, float, np.ndarray]:
-        """(policy jerk m/s^3, effective a_1 m/s^2, the action as float32 array (1,))."""
-        act = np.asarray(action, dtype=np.float32).reshape(-1)
+        """(policy jerk m/s^3, effective a_1 m/s^2, the action as float32 array (1,)).
+
+        ``action`` is in the shield's action space; the jerk is what the base env makes of it
+        after the action wrappers in between (:attr:`action_chain`)."""
+        # a copy: info keeps it, and a caller may reuse (and overwrite) its action array
+        act = np.array(action, dtype=np.float32).reshape(-1)
         if act.size != 1 or not np.isfinite(act[0]):
             raise ValueError(f"action must hold exactly one finite number, got {action!r}")
-        u = float(act[0])
+        env_act = act if self.action_chain.identity else self.action_chain.to_env(act)
+        if env_act.size != 1 or not np.isfinite(env_act[0]):
+            raise ValueError(f"action {action!r} arrives at the env as {env_act!r}")
+        u = float(env_act[0])
         u = -1.0 if u < -1.0 else (1.0 if u > 1.0 else u)
         jerk = u * self.action_scale
         je = min(max(jerk, -self._phys_jerk), self._phys_jerk)
@@ -521,6 +847,8 @@ class MPCShield(gym.Wrapper):
                     jerk = 0.0  # round-off: a bus at rest would otherwise creep (closed_loop)
                 executed = np.array([np.clip(jerk / self.action_scale, -1.0, 1.0)],
                                     dtype=np.float32)
+            # the env's action, passed on in the shield's action space
+            executed = self.action_chain.from_env(executed)
         if stop:
             cont = _Continuation(abs_times, np.concatenate([[a0], np.zeros(prob.K)]))
         elif active and self._reference is not None:
@@ -531,10 +859,16 @@ class MPCShield(gym.Wrapper):
                 "collision": collision, "status": status, "continuation": cont}
 
     def _read_state(self, obs: np.ndarray, info: Mapping[str, Any]) -> None:
-        self._obs = np.asarray(obs)
-        self._t = float(info.get("time", self._f("time")))
-        self._v = float(info.get("speed", self._f("speed")))
-        self._a = float(info.get("accel", self._f("accel")))
+        """The true state after a reset or step: ``obs`` and ``info`` as ``self.env`` returned
+        them only if nothing in between can have changed them, else the base env's own."""
+        if self._observation_passes:
+            self._obs = np.asarray(obs)
+            self._t = float(info.get("time", self._f("time")))
+            self._v = float(info.get("speed", self._f("speed")))
+            self._a = float(info.get("accel", self._f("accel")))
+        else:
+            assert self._true_state is not None
+            self._obs, self._t, self._v, self._a = self._true_state(self._base)
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None

@@ -209,3 +209,17 @@ def test_perf_function_runs() -> None:
 
     r = shielded_steps_per_second(300, repeats=1)
     assert r["steps_per_s"] > 0.0 and 0.0 <= r["intervention_rate"] <= 1.0
+
+
+def test_info_actions_are_copies_of_the_callers_array() -> None:
+    """A caller that reuses its action array (SB3's rollout buffers, a vector env's batch) must
+    not rewrite the actions already handed back in ``info``."""
+    env = _make()
+    env.reset(seed=0)
+    action = np.array([0.25], dtype=np.float32)
+    _, _, _, _, info = env.step(action)
+    action[0] = -0.75
+    assert info["policy_action"][0] == pytest.approx(0.25)
+    assert not np.shares_memory(info["policy_action"], action)
+    _, _, _, _, info2 = env.step(action)
+    assert not np.shares_memory(info["policy_action"], info2["policy_action"])
