@@ -76,7 +76,14 @@ import numpy as np
 import proxsuite
 
 from lexbus.controllers.active_set import solve_active_set, solve_rank_one, solve_rank_one_chain
-from lexbus.controllers.certificate import Blocks, CertificateSettings, certify, polish
+from lexbus.controllers.certificate import (
+    Blocks,
+    Certificate,
+    CertificateSettings,
+    bound_scale,
+    certify,
+    polish,
+)
 from lexbus.controllers.daqp_hierarchy import DaqpHierarchy, DaqpSettings
 
 _PQP = proxsuite.proxqp
@@ -117,8 +124,9 @@ class LexSettings:
             previous working set), ``"daqp"`` (the whole hierarchy in one DAQP call,
             :mod:`lexbus.controllers.daqp_hierarchy`, polished and certified level by level by
             :mod:`lexbus.controllers.certificate`; a result that is not certified is solved
-            again by the exact ``"active_set"`` path; not the default while its numpy
-            certificate costs more than the exact path, docs/performance.md) or
+            again by the exact ``"active_set"`` path; not the default: its plan() median is
+            still ~1.4-1.6x the exact path's (interleaved, docs/performance.md), and a
+            fallback compiles the exact path's kernels at its first use anyway) or
             ``"proxsuite"`` (proxsuite's dense QP per level, bounded iterations, results
             checked).
         eps_abs: proxsuite's absolute KKT accuracy.
@@ -157,7 +165,8 @@ class LexStats:
         fallback: solves settled by the exact active-set path (certificate failed or DAQP
             failed).
         daqp_failed: of the fallbacks, those where DAQP returned no result at all.
-        nnls: levels whose multipliers needed the NNLS search.
+        nnls: levels whose multipliers needed the NNLS search (the others were certified
+            by the candidate multipliers of :func:`lexbus.controllers.certificate.certify`).
     """
 
     certified: int = 0
@@ -416,6 +425,9 @@ class LexQP:
             self._daqp = DaqpHierarchy(self.E, self.C, mats, equality, self.settings.daqp)
             if self.E.shape[0]:
                 self._E_pinv = np.linalg.pinv(self.E)
+            # E z = e is consistent for every e when E has full row rank (no check needed)
+            self._E_full_rank = bool(
+                np.linalg.matrix_rank(self.E) == self.E.shape[0]) if self.E.shape[0] else True
             return
         tol = self.settings.rank_tol
         # Hard equalities: particular solution via pseudo-inverse, free space Z0.
@@ -833,9 +845,9 @@ class LexQP:
         if np.isnan(lower).any() or np.isnan(upper).any():
             raise ValueError("eq_rhs, ineq_lower, ineq_upper and level data must be free of NaN")
         p = self.E.shape[0]
-        if p and np.max(np.abs(self.E @ (self._E_pinv @ e) - e), initial=0.0) > 1e-8 * (
-            1 + np.max(np.abs(e))
-        ):
+        if p and not self._E_full_rank and np.max(
+            np.abs(self.E @ (self._E_pinv @ e) - e), initial=0.0
+        ) > 1e-8 * (1 + np.max(np.abs(e))):
             raise ValueError("hard equality constraints are inconsistent")
         if initial_guess is not None and not callable(initial_guess):
             guess = np.asarray(initial_guess, float)
@@ -847,14 +859,14 @@ class LexQP:
         stats = self.stats
         if res.z is not None:
             cs = self.settings.certificate
-            z = polish(self._blocks, res.z, lower, upper, res.relaxed, cs)
+            scale = bound_scale(lower, upper)
+            z = polish(self._blocks, res.z, lower, upper, res.relaxed, cs, scale)
             if z is not None:
-                cert = certify(self._blocks, z, lower, upper, res.relaxed, cs)
+                cert = certify(self._blocks, z, lower, upper, res.relaxed, cs, scale)
                 stats.nnls += cert.nnls
                 if cert.ok:
                     stats.certified += 1
-                    return self._daqp_solution(z, cert.values, cert.violations, res.relaxed,
-                                               lo_h, hi_h, res.iterations, t0)
+                    return self._daqp_solution(z, cert, res.relaxed, res.iterations, t0)
         else:
             stats.daqp_failed += 1
         stats.fallback += 1
@@ -864,14 +876,14 @@ class LexQP:
         sol.solve_time = time.perf_counter() - t0
         return sol
 
-    def _daqp_solution(self, z: np.ndarray, values: list[float], viols: list[np.ndarray],
-                       relaxed: bool, lo_h: np.ndarray, hi_h: np.ndarray, iterations: int,
+    def _daqp_solution(self, z: np.ndarray, cert: Certificate, relaxed: bool, iterations: int,
                        t0: float) -> LexSolution:
         """A certified DAQP result as a :class:`LexSolution`."""
         skip = 1 if relaxed and self.C.shape[0] else 0
-        hard_violation = _violation(self.C @ z, lo_h, hi_h) if self.C.shape[0] else np.zeros(0)
+        hard_violation = cert.hard_violation
         status = ("infeasible" if np.max(hard_violation, initial=0.0) > self.settings.accept_tol
                   else "optimal")
+        values, viols = cert.values, cert.violations
         results = [LevelResult(level.name, values[i + skip], viols[i + skip], "daqp",
                                iterations)
                    for i, level in enumerate(self.levels)]

@@ -267,3 +267,25 @@ def test_formulation_cache_is_bounded_on_random_first_intervals() -> None:
     before = mpc._formulations[key]
     mpc.plan(5.0, 0.0, 11.11, 30.0, obstacle_is_person=True, first_interval=key[2])
     assert mpc._formulations[key] is before
+
+
+@pytest.mark.parametrize("case", _reference_cases(), ids=lambda c: c["id"])
+def test_daqp_backend_matches_independent_reference(case: dict, daqp_planners) -> None:
+    """The reference plans of Figs. 2-5 on the DAQP backend: certified (no fallback) and every
+    acceleration within 1e-7 m/s^2 of the reference solver, as on the exact path."""
+    inp = case["inputs"]
+    mpc = daqp_planners[POLICY_OF_PROBLEM[inp["problem"]]]
+    before = [(f.solver.stats.certified, f.solver.stats.fallback)
+              for f in mpc._formulations.values()]
+    plan = mpc.plan(inp["v0"], inp["a0"], inp["vdes"], inp["x_obs"])
+    assert plan.status == "optimal"
+    np.testing.assert_allclose(plan.accel[1:], case["a"], atol=1e-7)
+    np.testing.assert_allclose(plan.speed[1:], case["v"], atol=1e-6)
+    np.testing.assert_allclose(plan.position[1:], case["x"], atol=1e-5)
+    ref_levels = [lv["value"] for lv in case["levels"]]
+    np.testing.assert_allclose(list(plan.levels.values())[: len(ref_levels)], ref_levels,
+                               rtol=1e-6, atol=1e-8)
+    after = [(f.solver.stats.certified, f.solver.stats.fallback)
+             for f in mpc._formulations.values()]
+    certified = sum(a[0] for a in after) - sum(b[0] for b in before)
+    assert certified == 1  # settled by the certificate, not by the exact fallback
