@@ -9,23 +9,25 @@ from __future__ import annotations
 
 import copy
 import math
-import struct
 from collections.abc import Mapping
-from dataclasses import fields
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from lexbus.bus_env.dynamics import (
-    LongitudinalDynamics,
-    PhysicalLimits,
-    Segment,
-    make_actuator,
+from lexbus.bus_env.bus_config import BUS_OPEN_KEYS, TIME_LIMIT, BusConfigured, bus_defaults
+from lexbus.bus_env.config import Choice, Integer, Real, Spec, check_table, merge
+from lexbus.bus_env.dynamics import LongitudinalDynamics
+from lexbus.bus_env.excess import ACCEL_LIMIT_TOLERANCE, limit_excess
+from lexbus.bus_env.gym_api import check_render_mode, read_action, warn_no_render_mode
+from lexbus.bus_env.observation import (
+    OBSERVATION_FIELDS,
+    ObservationPacker,
+    ObservationView,
+    observation_bounds,
 )
-from lexbus.bus_env.observation import OBSERVATION_FIELDS, ObservationView, observation_bounds
-from lexbus.bus_env.params import BusParams
+from lexbus.bus_env.reward import StepReward, step_cost
 from lexbus.bus_env.scenario import (
     PAPER_FIG9_TIME_LIMIT,
     PAPER_NOMINAL_SPEED,
@@ -38,111 +40,27 @@ from lexbus.bus_env.scenario import (
     random_world,
 )
 
-_INF = math.inf
-
-_DEFAULT_REWARD: dict[str, float] = {
-    "progress": 1.0,
-    "overspeed": 1.0,
-    "comfort": 1.0,
-    "safety": 10.0,
-    "jerk": 0.05,
-    "passenger_step": 1.0,
-    "passenger_fall": 20.0,
-    "collision": 50.0,
-    "collision_energy": 100.0,
-    "red_light": 20.0,
-    "missed_stop": 10.0,
-    "arrival": 10.0,
-}
-
-_DEFAULT_RENDER: dict[str, Any] = {
-    "width": 800,
-    "height": 240,
-    "view_behind": 25.0,
-    "view_ahead": 125.0,
-    "viewer": "highway-env",
-}
+__all__ = ["ACCEL_LIMIT_TOLERANCE", "DECEL_KEYS", "RENDER_VIEWERS", "BusDecelEnv"]
 
 #: ``config["render"]["viewer"]`` values: highway-env's ``EnvViewer`` or the pygame drawing.
 RENDER_VIEWERS = ("highway-env", "pygame")
 
-# Keys whose value is a dict validated by a dataclass (so no fixed default keys to merge over).
-_OPEN_KEYS = ("params", "passengers", "actuator")
+#: BusDecel-v0's own keys besides the shared bus keys (``bus_env.bus_config``) and the spawn
+#: models (checked by their dataclasses), with their ranges (SI units, px).
+DECEL_KEYS: dict[str, Spec] = {
+    "route_length": Real(0.0, 1e5, "m", open_low=True),
+    "scenario": Choice(SCENARIO_NAMES, none_ok=True),
+    "render.width": Integer(16, 8192, "px"),
+    "render.height": Integer(16, 8192, "px"),
+    "render.view_behind": Real(0.0, 1e4, "m"),
+    "render.view_ahead": Real(0.0, 1e4, "m", open_low=True),
+    "render.viewer": Choice(RENDER_VIEWERS),
+}
+
 _OPTION_KEYS = ("scenario", "time_limit")
 
 
-#: |a| within this of a_c or a_max (m/s^2) is not above it (round-off of plans on the limit).
-ACCEL_LIMIT_TOLERANCE = 1e-6
-
-
-def _excess(segments: list[Segment], limit: float) -> tuple[float, float, float]:
-    """(peak excess m/s^2, time above s, integral m/s) of max(0, |a| - limit) over segments.
-
-    Exact for the piecewise-linear acceleration of constant-jerk segments.
-    """
-    peak = 0.0
-    above = 0.0
-    area = 0.0
-    for d, a0, j in segments:
-        a1 = a0 + j * d
-        m = a0 if a0 >= a1 else a1
-        n = a0 if a0 <= a1 else a1
-        if m <= limit and -n <= limit:
-            continue
-        if m - limit > peak:
-            peak = m - limit
-        if -n - limit > peak:
-            peak = -n - limit
-        for p0, p1 in ((a0 - limit, a1 - limit), (-a0 - limit, -a1 - limit)):
-            if p0 >= 0.0 and p1 >= 0.0:
-                above += d
-                area += 0.5 * d * (p0 + p1)
-            elif p0 > 0.0 or p1 > 0.0:
-                hi = p0 if p0 > p1 else p1
-                tp = d * hi / abs(p1 - p0)
-                above += tp
-                area += 0.5 * tp * hi
-    return peak, above, area
-
-
-def _number(name: str, value: Any, *, positive: bool = True, allow_zero: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ValueError(f"config['{name}'] must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"config['{name}'] must be finite, got {value!r}")
-    if positive and (value < 0.0 or (value == 0.0 and not allow_zero)):
-        raise ValueError(f"config['{name}'] must be {'>=' if allow_zero else '>'} 0, "
-                         f"got {value!r}")
-    return value
-
-
-def _merge(base: dict[str, Any], update: Mapping[str, Any], path: str = "",
-           open_keys: tuple[str, ...] = _OPEN_KEYS) -> dict[str, Any]:
-    """Merge ``update`` into a deep copy of ``base``; unknown keys are a ValueError, except
-    inside the top-level ``open_keys`` (validated by their own dataclasses)."""
-    out = copy.deepcopy(base)
-    if not isinstance(update, Mapping):
-        raise ValueError(f"config{path} must be a dict, got {update!r}")
-    for key, value in update.items():
-        name = f"{path}.{key}" if path else str(key)
-        if key not in out:
-            raise ValueError(f"unknown config key '{name}'; valid: {', '.join(sorted(out))}")
-        if not path and key in open_keys:
-            if isinstance(value, Mapping) and isinstance(out[key], Mapping):
-                merged = dict(out[key])
-                merged.update(value)
-                out[key] = merged
-            else:
-                out[key] = copy.deepcopy(value)
-        elif isinstance(out[key], dict):
-            out[key] = _merge(out[key], value, name, open_keys)
-        else:
-            out[key] = copy.deepcopy(value)
-    return out
-
-
-class BusDecelEnv(gym.Env):
+class BusDecelEnv(BusConfigured, gym.Env):
     """
     ## Description
 
@@ -233,7 +151,8 @@ class BusDecelEnv(gym.Env):
 
     `gym.make("lexbus:BusDecel-v0", config={...}, render_mode=None | "rgb_array" | "human")`;
     `config` is merged over `BusDecelEnv.default_config()` (nested dicts merged; unknown keys and
-    bad values are a `ValueError` naming them):
+    bad values are a `ValueError` naming the key and its range, see `bus_env.bus_config.BUS_KEYS`
+    and `DECEL_KEYS`):
 
     - `dt` [0.1] control period (s); `max_jerk` [10.0] action scale (m/s^3);
     - `desired_speed` [11.11] (m/s); `initial_speed_ratio` [[1, 1]] fraction of it;
@@ -263,9 +182,7 @@ class BusDecelEnv(gym.Env):
 
     def __init__(self, config: Mapping[str, Any] | None = None,
                  render_mode: str | None = None) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, "
-                             f"got {render_mode!r}")
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
         self._renderer: Any = None
         self.configure(config or {})
@@ -276,102 +193,24 @@ class BusDecelEnv(gym.Env):
     def default_config(cls) -> dict[str, Any]:
         """The default configuration (a fresh deep copy)."""
         return {
-            "dt": 0.1,
-            "max_jerk": 10.0,
-            "desired_speed": PAPER_NOMINAL_SPEED,
-            "initial_speed_ratio": [1.0, 1.0],
-            "sensor_range": 100.0,
-            "time_limit": 180.0,
+            **bus_defaults(time_limit=180.0),
             "route_length": 1000.0,
-            "stop_tolerance": 1.0,
-            "contact_tolerance": 1e-3,
             "scenario": None,
-            "params": {},
-            "limits": {f.name: f.default for f in fields(PhysicalLimits)},
-            "actuator": "ideal",
-            "passengers": {},
             **{k: m().as_dict() for k, m in SPAWN_MODELS.items()},
-            "reward": dict(_DEFAULT_REWARD),
-            "render": dict(_DEFAULT_RENDER),
+            "render": {"width": 800, "height": 240, "view_behind": 25.0, "view_ahead": 125.0,
+                       "viewer": "highway-env"},
         }
 
     def configure(self, config: Mapping[str, Any]) -> None:
         """Merge ``config`` over the defaults, validate it and rebuild the components."""
-        cfg = _merge(self.default_config(), config)
+        cfg = merge(self.default_config(), config, BUS_OPEN_KEYS)
         self.config = cfg
-        self.dt = _number("dt", cfg["dt"])
-        self.max_jerk = _number("max_jerk", cfg["max_jerk"])
-        self.desired_speed = _number("desired_speed", cfg["desired_speed"])
-        self.sensor_range = _number("sensor_range", cfg["sensor_range"])
-        self.time_limit = _number("time_limit", cfg["time_limit"])
-        route = _number("route_length", cfg["route_length"])
-        tol = _number("stop_tolerance", cfg["stop_tolerance"])
-        contact = _number("contact_tolerance", cfg["contact_tolerance"], allow_zero=True)
-        ratio = cfg["initial_speed_ratio"]
-        if isinstance(ratio, (int, float)) and not isinstance(ratio, bool):
-            ratio = [ratio, ratio]
-        if not isinstance(ratio, (list, tuple)) or len(ratio) != 2:
-            raise ValueError(f"config['initial_speed_ratio'] must be a [low, high] pair, "
-                             f"got {ratio!r}")
-        lo = _number("initial_speed_ratio", ratio[0], allow_zero=True)
-        hi = _number("initial_speed_ratio", ratio[1], allow_zero=True)
-        if lo > hi:
-            raise ValueError(f"config['initial_speed_ratio'] must have low <= high, got {ratio!r}")
-        self._ratio = (lo, hi)
-        if cfg["scenario"] is not None and cfg["scenario"] not in SCENARIO_NAMES:
-            raise ValueError(f"config['scenario']: unknown scenario {cfg['scenario']!r}; "
-                             f"valid: {', '.join(SCENARIO_NAMES)}")
-        params = cfg["params"]
-        if isinstance(params, BusParams):
-            self.params = params
-        else:
-            if not isinstance(params, Mapping):
-                raise ValueError(f"config['params'] must be a dict, got {params!r}")
-            known = {f.name for f in fields(BusParams)}
-            for key in params:
-                if key not in known:
-                    raise ValueError(f"unknown config key 'params.{key}'; valid: "
-                                     f"{', '.join(sorted(known))}")
-            self.params = BusParams(**params)
-        try:
-            self.limits = PhysicalLimits(**cfg["limits"])
-        except ValueError as err:
-            raise ValueError(f"config['limits']: {err}") from None
-        try:
-            self.actuator = make_actuator(cfg["actuator"], self.params)
-        except ValueError as err:
-            raise ValueError(f"config['actuator']: {err}") from None
-        spawns = {}
-        for key, model in SPAWN_MODELS.items():
-            spawns[key] = model.from_dict(cfg[key])
-        self._scenario_config = ScenarioConfig(route, self.sensor_range, tol, contact, **spawns)
-        w = cfg["reward"]
-        for key, value in w.items():
-            _number(f"reward.{key}", value, allow_zero=True)
-        self._w = {k: float(v) for k, v in w.items()}
-        r = cfg["render"]
-        for key in ("width", "height"):
-            if not isinstance(r[key], int) or isinstance(r[key], bool) or r[key] < 16:
-                raise ValueError(f"config['render.{key}'] must be an int >= 16, got {r[key]!r}")
-        _number("render.view_behind", r["view_behind"], allow_zero=True)
-        _number("render.view_ahead", r["view_ahead"])
-        if r["viewer"] not in RENDER_VIEWERS:
-            raise ValueError(f"config['render.viewer'] must be one of {', '.join(RENDER_VIEWERS)}, "
-                             f"got {r['viewer']!r}")
-        pcfg = cfg["passengers"]
-        self._passenger_config = None
-        if pcfg is not None:
-            from lexbus.bus_env.passengers import PassengerConfig
-
-            if not isinstance(pcfg, Mapping):
-                raise ValueError(f"config['passengers'] must be a dict or None, got {pcfg!r}")
-            known = {f.name for f in fields(PassengerConfig)}
-            for key in pcfg:
-                if key not in known:
-                    raise ValueError(f"unknown config key 'passengers.{key}'; valid: "
-                                     f"{', '.join(sorted(known))}")
-            kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in pcfg.items()}
-            self._passenger_config = PassengerConfig(**kw)
+        self.apply_bus_config(cfg)
+        own = check_table(cfg, DECEL_KEYS)
+        spawns = {key: model.from_dict(cfg[key]) for key, model in SPAWN_MODELS.items()}
+        self._scenario_config = ScenarioConfig(own["route_length"], self.sensor_range,
+                                               self.stop_tolerance, self.contact_tolerance,
+                                               **spawns)
         self._build()
 
     def _build(self) -> None:
@@ -415,28 +254,12 @@ class BusDecelEnv(gym.Env):
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.observation_view = ObservationView(self.observation_fields)
-        n = len(self.observation_fields)
-        self._pack = struct.Struct(f"={n}f").pack_into
-        self._buffer = bytearray(4 * n)
-        self._obs = np.frombuffer(self._buffer, dtype=np.float32)
-        w = self._w
-        self._w_progress = w["progress"]
-        self._w_overspeed = w["overspeed"]
-        self._w_comfort = w["comfort"]
-        self._w_safety = w["safety"]
-        self._w_jerk = w["jerk"]
-        self._w_step = w["passenger_step"]
-        self._w_fall = w["passenger_fall"]
-        self._w_collision = w["collision"]
-        self._w_energy = w["collision_energy"]
-        self._w_red = w["red_light"]
-        self._w_missed = w["missed_stop"]
-        self._w_arrival = w["arrival"]
+        self._packer = ObservationPacker(self.observation_fields)
+        self._step_reward = StepReward(self.reward_weights, self.dt, self.params.mass)
         # limits count as met within ACCEL_LIMIT_TOLERANCE: a plan riding a_max exactly lands
         # 1e-8 m/s^2 above it after float round-off, which is no exceedance (cost) at all
         self._comfort = self.params.comfort_accel + ACCEL_LIMIT_TOLERANCE
         self._safety = self.params.safety_accel + ACCEL_LIMIT_TOLERANCE
-        self._mass = self.params.mass
         self._steps = 0
         self._time = 0.0
         self._max_steps = 0
@@ -468,7 +291,7 @@ class BusDecelEnv(gym.Env):
             v0 = world.initial_speed if world.initial_speed is not None else v_des
             limit = world.time_limit if world.time_limit is not None else self.time_limit
         if "time_limit" in options:
-            limit = _number("time_limit", options["time_limit"])
+            limit = TIME_LIMIT.check("time_limit", options["time_limit"])
         self.scenario = world
         self._v_des = v_des
         self.episode_time_limit = limit
@@ -489,22 +312,7 @@ class BusDecelEnv(gym.Env):
         return obs, info
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
-        try:
-            u = float(action.item())
-        except AttributeError:
-            arr = np.asarray(action, dtype=np.float64).reshape(-1)
-            if arr.size != 1:
-                raise ValueError(f"action must hold exactly one value, got {action!r}") from None
-            u = float(arr[0])
-        except (ValueError, TypeError):
-            raise ValueError(f"action must hold exactly one number, got {action!r}") from None
-        if u != u or u == _INF or u == -_INF:
-            raise ValueError(f"action must be finite, got {action!r}")
-        clipped = False
-        if u > 1.0:
-            u, clipped = 1.0, True
-        elif u < -1.0:
-            u, clipped = -1.0, True
+        u, clipped = read_action(action)
         dyn = self.dynamics
         x0, v0 = dyn.position, dyn.speed
         segments = dyn.step(u * self._jerk_scale)
@@ -519,41 +327,19 @@ class BusDecelEnv(gym.Env):
         world = self.scenario
         assert world is not None, "call reset() before step()"
         ev = world.step(t0, dt, x0, v0, segments, x1, dyn.speed, dyn.at_rest, dyn.rest_time)
-        c_peak, c_time, c_area = _excess(segments, self._comfort)
-        if c_peak > 0.0:
-            s_peak, s_time, s_area = _excess(segments, self._safety)
-        else:
-            s_peak = s_time = s_area = 0.0
+        (c_peak, c_time, c_area), (s_peak, s_time, s_area) = limit_excess(
+            segments, self._comfort, self._safety)
         pop = self.passengers
         if pop is not None:
             rep = pop.step(segments)
             p_steps, p_falls, p_margin = rep.new_steps, rep.new_falls, rep.min_margin
         else:
             p_steps, p_falls, p_margin = 0, 0, 1.0
-        v_des = self._v_des
-        vbar = (x1 - x0) / dt
-        reward = self._w_progress * dt * (vbar if vbar < v_des else v_des) / v_des
-        if vbar > v_des:
-            reward -= self._w_overspeed * dt * (vbar - v_des) / v_des
-        reward -= self._w_comfort * c_area + self._w_safety * s_area + self._w_jerk * dt * u * u
-        if p_steps or p_falls:
-            reward -= self._w_step * p_steps + self._w_fall * p_falls
-        cost = float(p_falls) + (1.0 if s_time > 0.0 else 0.0)
-        terminated = False
-        if ev.collision:
-            energy = 0.5 * self._mass * ev.impact_speed * ev.impact_speed * 1e-6
-            reward -= self._w_collision + self._w_energy * energy
-            cost += 1.0
-            terminated = True
-        if ev.red_light:
-            reward -= self._w_red
-            cost += 1.0
-        if ev.stop_missed or ev.terminal_overshoot:
-            reward -= self._w_missed
-            terminated = terminated or ev.terminal_overshoot
-        if ev.arrived:
-            reward += self._w_arrival
-            terminated = True
+        reward = self._step_reward.total(self._v_des, x1 - x0, u, c_area, s_area, p_steps,
+                                         p_falls, ev.collision, ev.impact_speed, ev.red_light,
+                                         ev.stop_missed or ev.terminal_overshoot, ev.arrived)
+        cost = step_cost(p_falls, s_time, ev.collision, ev.red_light)
+        terminated = ev.collision or ev.terminal_overshoot or ev.arrived
         truncated = not terminated and self._steps >= self._max_steps
         obs = self._observe()
         info = {
@@ -595,20 +381,16 @@ class BusDecelEnv(gym.Env):
         assert world is not None
         x = dyn.position
         t = self._time
-        (o_p, o_d, o_v, o_a, o_pers, o_veh, s_p, s_d, l_p, l_d, l_red, l_ttc, p_p, p_d, p_t,
-         l_amb, s_term, dwell, q_p, q_d, q_t) = world.observe(t, x)
-        if l_ttc > self._ttc_cap:
-            l_ttc = self._ttc_cap
-        self._pack(self._buffer, 0, t, dyn.speed, dyn.accel, self._v_des, o_p, o_d, o_v, o_a,
-                   o_pers, o_veh, s_p, s_d, l_p, l_d, l_red, l_ttc, p_p, p_d, p_t, l_amb, s_term,
-                   dwell, dyn.accel_command, self._last_jerk, x, q_p, q_d, q_t)
-        return self._obs.copy()
+        seen = world.observe(t, x)
+        if seen.light_time_to_change > self._ttc_cap:
+            seen = seen._replace(light_time_to_change=self._ttc_cap)
+        return self._packer.pack(t, dyn.speed, dyn.accel, self._v_des, dyn.accel_command,
+                                 self._last_jerk, x, seen)
 
     # ------------------------------------------------------------------ rendering
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode= to "
-                            "gym.make (\"rgb_array\" or \"human\")")
+            warn_no_render_mode()
             return None
         if self.scenario is None:
             raise RuntimeError("call reset() before render()")

@@ -9,12 +9,18 @@ or use an :class:`ObservationView`::
 
 All distances are measured from the bus front along the lane, within the sensor range R; a
 "nothing seen" distance reads R (and the matching ``*_present`` flag 0).
+
+The envs assemble an observation from the bus's own fields (named by :class:`BusReading`) and a
+:class:`WorldReading` (what its sensors see, ``World.observe``), whose fields are named like the
+observation's, with an :class:`ObservationPacker` built from the env's field list.
 """
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -55,6 +61,108 @@ FIELD_DOCS: dict[str, str] = {
 }
 
 OBSERVATION_FIELDS: tuple[str, ...] = tuple(FIELD_DOCS)
+
+
+class BusReading(NamedTuple):
+    """The bus's own observation fields (see ``FIELD_DOCS``)."""
+
+    time: float
+    speed: float
+    accel: float
+    desired_speed: float
+    accel_command: float
+    jerk: float
+    position: float
+
+
+class WorldReading(NamedTuple):
+    """What the bus's sensors see ahead: the road's observation fields (see ``FIELD_DOCS``).
+
+    Distances (m) from the bus front along the lane, R if nothing is seen; times (s); flags 0.0
+    or 1.0.
+    """
+
+    obstacle_present: float
+    obstacle_distance: float
+    obstacle_speed: float
+    obstacle_accel: float
+    obstacle_is_person: float
+    obstacle_is_vehicle: float
+    stop_present: float
+    stop_distance: float
+    light_present: float
+    light_distance: float
+    light_is_red: float
+    light_time_to_change: float
+    pedestrian_present: float
+    pedestrian_distance: float
+    pedestrian_time_to_step_in: float
+    light_is_amber: float
+    stop_is_terminal: float
+    dwell_remaining: float
+    pedestrian2_present: float
+    pedestrian2_distance: float
+    pedestrian2_time_to_step_in: float
+
+
+#: ``new_reading(WorldReading, values)``: a reading from the tuple of its values in field order,
+#: without the argument parsing of ``WorldReading(...)`` (the envs' per-step hot path).
+new_reading = tuple.__new__
+
+#: The fields of a :class:`BusReading` followed by those of a :class:`WorldReading`.
+READING_FIELDS: tuple[str, ...] = BusReading._fields + WorldReading._fields
+if sorted(READING_FIELDS) != sorted(OBSERVATION_FIELDS):
+    raise RuntimeError("BusReading and WorldReading must name every observation field once")
+
+
+class ObservationPacker:
+    """Writes the bus's fields, a :class:`WorldReading` and ``extra`` values into float32
+    observation vectors whose entries follow ``fields``.
+
+    :meth:`pack` is generated from the field list (``source`` holds its text): its parameters
+    are the :class:`BusReading` fields, the world reading and the extra values; it unpacks the
+    latter into variables named like the fields and hands everything to one
+    ``struct.pack_into`` in the order of ``fields``, as fast as a hand-written call.
+
+    Arguments:
+        fields: the env's observation fields, in order.
+        extra: names of the values after the readings (the env's own fields), in the order
+            they are handed to :meth:`pack`.
+    """
+
+    def __init__(self, fields: Sequence[str], extra: Sequence[str] = ()) -> None:
+        extra = tuple(extra)
+        sources = READING_FIELDS + extra
+        missing = [f for f in fields if f not in sources]
+        if missing or sorted(fields) != sorted(sources):
+            raise ValueError(f"observation fields {tuple(fields)} must be those of the "
+                             f"readings and {extra} once each"
+                             + (f" (unknown: {', '.join(missing)})" if missing else ""))
+        self.fields: tuple[str, ...] = tuple(fields)
+        n = len(self.fields)
+        buffer = bytearray(4 * n)
+        # the readings' fields are identifiers; extra ones need not be (curvature_2.5m)
+        name = {f: f for f in READING_FIELDS} | {f: f"extra_{i}" for i, f in enumerate(extra)}
+        unpacked = WorldReading._fields + extra
+        self.source = "".join([
+            f"def pack({', '.join(BusReading._fields)}, world, extra=()):\n",
+            f"    ({', '.join(name[f] for f in unpacked)},) = world + extra\n",
+            f"    _pack_into(_buffer, 0, {', '.join(name[f] for f in self.fields)})\n",
+            "    return _vector.copy()\n",
+        ])
+        namespace: dict[str, object] = {
+            "_pack_into": struct.Struct(f"={n}f").pack_into, "_buffer": buffer,
+            "_vector": np.frombuffer(buffer, dtype=np.float32)}
+        exec(compile(self.source, f"<ObservationPacker of {n} fields>", "exec"), namespace)
+        self.pack = namespace["pack"]  # type: ignore[method-assign]  # the generated one
+
+    def pack(self, time: float, speed: float, accel: float, desired_speed: float,
+             accel_command: float, jerk: float, position: float, world: WorldReading,
+             extra: tuple[float, ...] = ()) -> np.ndarray:
+        """A new observation vector (float32, rounded from the floats given): the bus's
+        fields (:class:`BusReading`), what it sees and the extra values. Each instance
+        replaces this method by its generated function."""
+        raise NotImplementedError
 
 
 @dataclass(frozen=True)

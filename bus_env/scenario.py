@@ -58,13 +58,15 @@ gives the same episode bit for bit.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from lexbus.bus_env.config import PROBABILITY, Pair, Real, Section, spec_field
 from lexbus.bus_env.dynamics import Segment, state_at, time_at_position
+from lexbus.bus_env.observation import WorldReading, new_reading
 
 INF = math.inf
 
@@ -93,70 +95,19 @@ GREEN, AMBER, RED = 0, 1, 2
 
 
 # ---------------------------------------------------------------------------- spawn models
-def _check_number(name: str, value: Any, lo: float = 0.0, hi: float = INF,
-                  allow_inf: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    if math.isnan(value) or (math.isinf(value) and not allow_inf):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    if not lo <= value <= hi:
-        raise ValueError(f"{name} must be in [{lo}, {hi}], got {value!r}")
-    return float(value)
-
-
-def _check_range(name: str, value: Any, lo: float = 0.0, allow_inf: bool = False
-                 ) -> tuple[float, float]:
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
-        value = (value, value)
-    if not isinstance(value, (list, tuple)) or len(value) != 2:
-        raise ValueError(f"{name} must be a [low, high] pair, got {value!r}")
-    a = _check_number(f"{name}[0]", value[0], lo, allow_inf=allow_inf)
-    b = _check_number(f"{name}[1]", value[1], lo, allow_inf=allow_inf)
-    if a > b:
-        raise ValueError(f"{name} must have low <= high, got {value!r}")
-    return (a, b)
-
-
-class _Spawn:
-    """Validation shared by the spawn-model dataclasses: ranges are [low, high] pairs."""
-
-    _ranges: tuple[str, ...] = ()
-    _probabilities: tuple[str, ...] = ()
-    _inf_ok: tuple[str, ...] = ()
-    _prefix = ""
-
-    def __post_init__(self) -> None:
-        for f in fields(self):  # type: ignore[arg-type]
-            name = f"{self._prefix}.{f.name}"
-            value = getattr(self, f.name)
-            if f.name in self._ranges:
-                object.__setattr__(self, f.name, _check_range(
-                    name, value, allow_inf=f.name in self._inf_ok))
-            elif f.name in self._probabilities:
-                _check_number(name, value, 0.0, 1.0)
-            else:
-                _check_number(name, value)
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any] | None) -> Any:
-        if data is None:
-            data = {}
-        if not isinstance(data, Mapping):
-            raise ValueError(f"{cls._prefix} must be a dict, got {data!r}")
-        known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
-        for key in data:
-            if key not in known:
-                raise ValueError(f"unknown config key '{cls._prefix}.{key}'; valid: "
-                                 f"{', '.join(sorted(known))}")
-        return cls(**data)
-
-    def as_dict(self) -> dict[str, Any]:
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
-                for f in fields(self)}  # type: ignore[arg-type]
+#: Ranges of the spawn models' numbers (SI units).
+RATE = Real(0.0, 10.0, "1/s")
+PER_KM = Real(0.0, 1000.0, "1/km")
+START = Real(0.0, 1e5, "m")
+DISTANCE = Pair(Real(0.0, 1000.0, "m"))
+SPEED = Pair(Real(0.0, 50.0, "m/s"))
+DECEL = Pair(Real(0.0, 20.0, "m/s^2"))
+DURATION = Pair(Real(0.0, 3600.0, "s"))
+STAY = Pair(Real(0.0, 1e5, "s", inf_ok=True))
 
 
 @dataclass(frozen=True)
-class ObstacleSpawn(_Spawn):
+class ObstacleSpawn(Section):
     """Static obstacles appearing suddenly ahead (Secs. III-IV).
 
     Attributes:
@@ -166,18 +117,15 @@ class ObstacleSpawn(_Spawn):
         clear_time: [min, max] time it stays before it leaves the lane (s); inf = forever.
     """
 
-    rate: float = 1.0 / 60.0
-    distance: tuple[float, float] = (20.0, 90.0)
-    person_probability: float = 0.5
-    clear_time: tuple[float, float] = (5.0, 20.0)
-    _ranges = ("distance", "clear_time")
-    _probabilities = ("person_probability",)
-    _inf_ok = ("clear_time",)
-    _prefix = "obstacles"
+    rate: float = spec_field(1.0 / 60.0, RATE)
+    distance: tuple[float, float] = spec_field((20.0, 90.0), DISTANCE)
+    person_probability: float = spec_field(0.5, PROBABILITY)
+    clear_time: tuple[float, float] = spec_field((5.0, 20.0), STAY)
+    prefix = "obstacles"
 
 
 @dataclass(frozen=True)
-class LeadVehicleSpawn(_Spawn):
+class LeadVehicleSpawn(Section):
     """A vehicle ahead in the lane that brakes at random.
 
     Attributes:
@@ -191,21 +139,19 @@ class LeadVehicleSpawn(_Spawn):
         length: vehicle length (m), for drawing.
     """
 
-    probability: float = 0.3
-    gap: tuple[float, float] = (20.0, 80.0)
-    speed: tuple[float, float] = (5.0, 11.11)
-    brake_rate: float = 0.05
-    brake_decel: tuple[float, float] = (1.0, 5.0)
-    brake_duration: tuple[float, float] = (1.0, 5.0)
-    resume_accel: float = 1.0
-    length: float = 4.5
-    _ranges = ("gap", "speed", "brake_decel", "brake_duration")
-    _probabilities = ("probability",)
-    _prefix = "lead_vehicles"
+    probability: float = spec_field(0.3, PROBABILITY)
+    gap: tuple[float, float] = spec_field((20.0, 80.0), DISTANCE)
+    speed: tuple[float, float] = spec_field((5.0, 11.11), SPEED)
+    brake_rate: float = spec_field(0.05, RATE)
+    brake_decel: tuple[float, float] = spec_field((1.0, 5.0), DECEL)
+    brake_duration: tuple[float, float] = spec_field((1.0, 5.0), DURATION)
+    resume_accel: float = spec_field(1.0, Real(0.0, 10.0, "m/s^2"))
+    length: float = spec_field(4.5, Real(0.0, 50.0, "m"))
+    prefix = "lead_vehicles"
 
 
 @dataclass(frozen=True)
-class LightSpawn(_Spawn):
+class LightSpawn(Section):
     """Traffic lights with stop lines, placed along the route (Poisson in space).
 
     Attributes:
@@ -214,17 +160,16 @@ class LightSpawn(_Spawn):
         green, amber, red: [min, max] phase durations (s), drawn per light.
     """
 
-    per_km: float = 2.0
-    min_distance: float = 40.0
-    green: tuple[float, float] = (15.0, 30.0)
-    amber: tuple[float, float] = (3.0, 3.0)
-    red: tuple[float, float] = (10.0, 25.0)
-    _ranges = ("green", "amber", "red")
-    _prefix = "lights"
+    per_km: float = spec_field(2.0, PER_KM)
+    min_distance: float = spec_field(40.0, START)
+    green: tuple[float, float] = spec_field((15.0, 30.0), DURATION)
+    amber: tuple[float, float] = spec_field((3.0, 3.0), DURATION)
+    red: tuple[float, float] = spec_field((10.0, 25.0), DURATION)
+    prefix = "lights"
 
 
 @dataclass(frozen=True)
-class PedestrianSpawn(_Spawn):
+class PedestrianSpawn(Section):
     """Pedestrians waiting on the sidewalk (Poisson in space, Sec. VII).
 
     Attributes:
@@ -237,20 +182,17 @@ class PedestrianSpawn(_Spawn):
         clear_time: [min, max] time one stays in the lane before it has crossed (s).
     """
 
-    per_km: float = 4.0
-    min_distance: float = 30.0
-    time_to_step_in: tuple[float, float] = (0.5, 3.0)
-    step_in_probability: float = 0.1
-    trigger_distance: tuple[float, float] = (15.0, 60.0)
-    clear_time: tuple[float, float] = (3.0, 8.0)
-    _ranges = ("time_to_step_in", "trigger_distance", "clear_time")
-    _probabilities = ("step_in_probability",)
-    _inf_ok = ("clear_time",)
-    _prefix = "pedestrians"
+    per_km: float = spec_field(4.0, PER_KM)
+    min_distance: float = spec_field(30.0, START)
+    time_to_step_in: tuple[float, float] = spec_field((0.5, 3.0), Pair(Real(0.0, 60.0, "s")))
+    step_in_probability: float = spec_field(0.1, PROBABILITY)
+    trigger_distance: tuple[float, float] = spec_field((15.0, 60.0), DISTANCE)
+    clear_time: tuple[float, float] = spec_field((3.0, 8.0), STAY)
+    prefix = "pedestrians"
 
 
 @dataclass(frozen=True)
-class BusStopSpawn(_Spawn):
+class BusStopSpawn(Section):
     """Bus stops along the route (Poisson in space).
 
     Attributes:
@@ -259,14 +201,13 @@ class BusStopSpawn(_Spawn):
         dwell: [min, max] dwell time at the stop (s).
     """
 
-    per_km: float = 1.0
-    min_distance: float = 60.0
-    dwell: tuple[float, float] = (5.0, 15.0)
-    _ranges = ("dwell",)
-    _prefix = "bus_stops"
+    per_km: float = spec_field(1.0, PER_KM)
+    min_distance: float = spec_field(60.0, START)
+    dwell: tuple[float, float] = spec_field((5.0, 15.0), DURATION)
+    prefix = "bus_stops"
 
 
-SPAWN_MODELS: dict[str, type[_Spawn]] = {
+SPAWN_MODELS: dict[str, type[Section]] = {
     "obstacles": ObstacleSpawn,
     "lead_vehicles": LeadVehicleSpawn,
     "lights": LightSpawn,
@@ -538,13 +479,10 @@ class World:
     def next_bus_stop(self) -> BusStop | None:
         return self.bus_stops[self._stop_i] if self._stop_i < len(self.bus_stops) else None
 
-    def observe(self, t: float, x: float) -> tuple[float, ...]:
-        """What the sensors see at time ``t`` (s) from bus front ``x`` (m).
-
-        Returns the observation fields from ``obstacle_present`` to ``pedestrian_time_to_step_in``
-        followed by ``light_is_amber``, ``stop_is_terminal``, ``dwell_remaining`` and the
-        ``pedestrian2_*`` fields (see :mod:`lexbus.bus_env.observation`).
-        """
+    def observe(self, t: float, x: float) -> WorldReading:
+        """What the sensors see at time ``t`` (s) from bus front ``x`` (m): the road's
+        observation fields (see :mod:`lexbus.bus_env.observation`); the time to change of a
+        light is not capped."""
         R = self.sensor_range
         # nearest obstacle: static ones and the lead vehicle's rear
         o_d = R
@@ -601,23 +539,27 @@ class World:
         elif s_d < -self.stop_tolerance:  # only after overshooting the terminal (episode ends)
             s_d = -self.stop_tolerance
         # the next two pedestrians on the sidewalk (waiting or walking) ahead
-        seen: list[tuple[float, float]] = []
+        p_present = p_time = q_present = q_time = 0.0
+        p_d = q_d = R
         peds = self.pedestrians
         i = self._ped_i
         n = len(peds)
-        while i < n and len(seen) < 2:
+        while i < n:
             p = peds[i]
             d = p.position - x
             if d > R:
                 break
             if d >= 0.0 and (p.state == "waiting" or p.state == "walking"):
-                seen.append((d, p.remaining(t)))
+                if not p_present:
+                    p_present, p_d, p_time = 1.0, d, p.remaining(t)
+                else:
+                    q_present, q_d, q_time = 1.0, d, p.remaining(t)
+                    break
             i += 1
-        p_present, (p_d, p_time) = (1.0, seen[0]) if seen else (0.0, (R, 0.0))
-        q_present, (q_d, q_time) = (1.0, seen[1]) if len(seen) > 1 else (0.0, (R, 0.0))
-        return (o_present, o_d, o_v, o_a, o_person, o_vehicle, s_present, s_d, l_present, l_d,
-                l_red, l_ttc, p_present, p_d, p_time, l_amber, s_terminal, dwell_remaining,
-                q_present, q_d, q_time)
+        return new_reading(WorldReading, (  # in WorldReading's field order
+            o_present, o_d, o_v, o_a, o_person, o_vehicle, s_present, s_d, l_present, l_d, l_red,
+            l_ttc, p_present, p_d, p_time, l_amber, s_terminal, dwell_remaining, q_present, q_d,
+            q_time))
 
     # ----------------------------------------------------------------- step
     def step(self, t0: float, dt: float, x0: float, v0: float, segments: Sequence[Segment],
@@ -712,9 +654,12 @@ class World:
                     self.obstacles.append(Obstacle(p.position, "pedestrian", t1,
                                                    t1 + p.clear_time))
             i += 1
-        # obstacles: leave, appear
-        if self.obstacles:
-            self.obstacles = [o for o in self.obstacles if o.clear_at > t1]
+        # obstacles: leave (a new list only when one does), appear
+        obstacles = self.obstacles
+        for o in obstacles:
+            if o.clear_at <= t1:
+                self.obstacles = [o for o in obstacles if o.clear_at > t1]
+                break
         if t1 >= self.next_obstacle_time:
             self._spawn_obstacle(t1, x1)
         if lead is not None:

@@ -10,12 +10,10 @@ and agent of this project drives it unchanged. See :class:`BusTrafficEnv`.
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from highway_env.envs.common.abstract import AbstractEnv
@@ -23,17 +21,48 @@ from highway_env.envs.common.action import ActionType
 from highway_env.envs.common.graphics import EnvViewer
 from highway_env.envs.common.observation import ObservationType
 
-from lexbus.bus_env.dynamics import LongitudinalDynamics, PhysicalLimits, Segment, make_actuator
-from lexbus.bus_env.env import _DEFAULT_REWARD, _excess, _merge, _number
-from lexbus.bus_env.observation import OBSERVATION_FIELDS, ObservationView, observation_bounds
-from lexbus.bus_env.params import BusParams
+from lexbus.bus_env.bus_config import (
+    BUS_OPEN_KEYS,
+    TIME_LIMIT,
+    BusConfigured,
+    bus_defaults,
+    passenger_config,
+)
+from lexbus.bus_env.config import (
+    PROBABILITY,
+    Choice,
+    Flag,
+    Integer,
+    Optional,
+    Pair,
+    Real,
+    Section,
+    Spec,
+    Vector,
+    check_table,
+    merge,
+    spec_field,
+)
+from lexbus.bus_env.dynamics import LongitudinalDynamics, Segment
+from lexbus.bus_env.excess import combined_limit_excess, limit_excess
+from lexbus.bus_env.gym_api import check_render_mode, read_action, warn_no_render_mode
+from lexbus.bus_env.observation import (
+    OBSERVATION_FIELDS,
+    ObservationPacker,
+    ObservationView,
+    WorldReading,
+    observation_bounds,
+)
+from lexbus.bus_env.reward import NO_TERMS, RewardTerms, StepReward, step_cost
 from lexbus.bus_env.scenario import (
+    DECEL,
+    DISTANCE,
+    DURATION,
     PAPER_NOMINAL_SPEED,
+    RATE,
+    SPEED,
     ObstacleSpawn,
     PedestrianSpawn,
-    _check_number,
-    _check_range,
-    _Spawn,
 )
 from lexbus.bus_env.traffic_road import DEFAULT_ROAD, RouteFrame, TrafficRoad, parse_road
 from lexbus.bus_env.traffic_vehicles import BusVehicle, RoadObstacle, RoadPedestrian, TrafficCar
@@ -46,10 +75,38 @@ TRAFFIC_SCENARIOS: tuple[str, ...] = ("brake-cutin", "curve")
 #: Preview distances (m ahead of the bus centre) of the default curvature fields.
 DEFAULT_PREVIEW: tuple[float, ...] = tuple(float(d) for d in range(0, 101, 10))
 
-_OPEN_KEYS = ("params", "passengers", "lateral_passengers", "actuator")
+_OPEN_KEYS = (*BUS_OPEN_KEYS, "lateral_passengers")
 _OPTION_KEYS = ("scenario", "time_limit", "config")
 _TIME_CAP = 1000.0  # observation bound of "time" is max(time_limit, this) + dt
-_BODY_MARGIN = 0.02  # m taken off sensed distances beyond the rectangles' corner overhang
+
+#: Taken off sensed distances beyond the rectangles' corner overhang (m).
+BODY_MARGIN = 0.02
+
+_SCREEN = Integer(16, 8192, "px")
+
+#: BusTraffic-v0's own keys besides the shared bus keys (``bus_env.bus_config``) and the spawn
+#: models (checked by their dataclasses), with their ranges (SI units, px).
+TRAFFIC_KEYS: dict[str, Spec] = {
+    "scenario": Choice(TRAFFIC_SCENARIOS, none_ok=True),
+    "terminal": Flag(),
+    "terminal_margin": Real(0.0, 1000.0, "m"),
+    "corridor_margin": Real(0.0, 10.0, "m"),
+    "lanes": Integer(1, 10),
+    "lane_width": Real(0.0, 20.0, "m", open_low=True),
+    "speed_limit": Real(0.0, 50.0, "m/s", open_low=True),
+    "curvature_preview": Vector(Real(0.0, 1000.0, "m"), min_length=2, increasing=True),
+    "policy_frequency": Optional(Real(0.0, 1000.0, "Hz", open_low=True)),
+    "simulation_frequency": Optional(Real(0.0, 10000.0, "Hz", open_low=True)),
+    "screen_width": _SCREEN,
+    "screen_height": _SCREEN,
+    "scaling": Real(0.0, 1000.0, "px/m", open_low=True),
+    "centering_position": Vector(Real(0.0, 1.0), length=2),
+    "show_trajectories": Flag(),
+    "render_agent": Flag(),
+    "real_time_rendering": Flag(),
+    "neighbour_vehicles_connected_lanes": Flag(),
+    "offscreen_rendering": Flag(none_ok=True),
+}
 
 
 def curvature_field(distance: float) -> str:
@@ -57,8 +114,12 @@ def curvature_field(distance: float) -> str:
     return f"curvature_{distance:g}m"
 
 
+#: A [min, max] pair of car counts.
+_COUNTS = Pair(Real(0.0, 100.0, whole=True))
+
+
 @dataclass(frozen=True)
-class TrafficSpawn(_Spawn):
+class TrafficSpawn(Section):
     """Random traffic of BusTraffic-v0 (highway-env IDM cars).
 
     Attributes:
@@ -77,83 +138,20 @@ class TrafficSpawn(_Spawn):
         cut_in_gap: [min, max] its rear ahead of the bus front when it starts cutting in (m).
     """
 
-    lead_probability: float = 0.8
-    lead_gap: tuple[float, float] = (25.0, 60.0)
-    lead_speed: tuple[float, float] = (6.0, 11.0)
-    lane_followers: tuple[float, float] = (0.0, 1.0)
-    other_vehicles: tuple[float, float] = (1.0, 4.0)
-    other_span: tuple[float, float] = (-60.0, 150.0)
-    other_speed: tuple[float, float] = (9.0, 13.5)
-    brake_rate: float = 0.03
-    brake_decel: tuple[float, float] = (3.0, 6.0)
-    brake_duration: tuple[float, float] = (1.0, 4.0)
-    cut_in_probability: float = 0.5
-    cut_in_gap: tuple[float, float] = (10.0, 25.0)
-    _ranges = ("lead_gap", "lead_speed", "lane_followers", "other_vehicles", "other_speed",
-               "brake_decel", "brake_duration", "cut_in_gap")
-    _probabilities = ("lead_probability", "cut_in_probability")
-    _prefix = "traffic"
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            name = f"{self._prefix}.{f.name}"
-            value = getattr(self, f.name)
-            if f.name == "other_span":  # relative to the bus: may start behind it
-                object.__setattr__(self, f.name, _check_range(name, value, lo=-_INF))
-            elif f.name in self._ranges:
-                object.__setattr__(self, f.name, _check_range(name, value))
-            elif f.name in self._probabilities:
-                _check_number(name, value, 0.0, 1.0)
-            else:
-                _check_number(name, value)
-        for name in ("lane_followers", "other_vehicles"):
-            lo, hi = getattr(self, name)
-            if lo != int(lo) or hi != int(hi):
-                raise ValueError(f"traffic.{name} must be a [min, max] pair of counts, "
-                                 f"got {getattr(self, name)!r}")
-        _check_number("traffic.brake_decel[1]", self.brake_decel[1], 0.0, 20.0)
-
-
-def _combined_excess(segments: list[Segment], s0: float, v0: float, frame: RouteFrame,
-                     limit: float, samples: int = 4
-                     ) -> tuple[float, float, float, float]:
-    """(peak excess, time above, integral, peak |a_lat|) of max(0, sqrt(a^2 + (v^2 k)^2) - limit).
-
-    ``s0`` is the route coordinate of the bus centre and ``v0`` its speed at the start of the
-    segments. The acceleration is exact (linear per segment); the combined magnitude is sampled
-    at ``samples`` + 1 points of every constant-jerk segment (trapezoids in between).
-    """
-    peak = above = area = lat_peak = 0.0
-    s, v = s0, v0
-    kappa_at = frame.curvature_at
-    for d, a0, j in segments:
-        h = d / samples
-        prev_e = prev_t = None
-        for i in range(samples + 1):
-            t = i * h
-            a = a0 + j * t
-            vt = v + t * (a0 + 0.5 * j * t)
-            st = s + t * (v + t * (0.5 * a0 + t * j / 6.0))
-            lat = vt * vt * kappa_at(st)
-            if abs(lat) > lat_peak:
-                lat_peak = abs(lat)
-            e = math.sqrt(a * a + lat * lat) - limit
-            if e > peak:
-                peak = e
-            if prev_e is not None and (e > 0.0 or prev_e > 0.0):
-                dt = t - prev_t
-                if e >= 0.0 and prev_e >= 0.0:
-                    above += dt
-                    area += 0.5 * dt * (e + prev_e)
-                else:
-                    hi = e if e > prev_e else prev_e
-                    tp = dt * hi / abs(e - prev_e)
-                    above += tp
-                    area += 0.5 * tp * hi
-            prev_e, prev_t = e, t
-        s += d * (v + d * (0.5 * a0 + d * j / 6.0))
-        v += d * (a0 + 0.5 * j * d)
-    return max(peak, 0.0), above, area, lat_peak
+    lead_probability: float = spec_field(0.8, PROBABILITY)
+    lead_gap: tuple[float, float] = spec_field((25.0, 60.0), DISTANCE)
+    lead_speed: tuple[float, float] = spec_field((6.0, 11.0), SPEED)
+    lane_followers: tuple[float, float] = spec_field((0.0, 1.0), _COUNTS)
+    other_vehicles: tuple[float, float] = spec_field((1.0, 4.0), _COUNTS)
+    other_span: tuple[float, float] = spec_field((-60.0, 150.0),
+                                                 Pair(Real(-1000.0, 1000.0, "m")))
+    other_speed: tuple[float, float] = spec_field((9.0, 13.5), SPEED)
+    brake_rate: float = spec_field(0.03, RATE)
+    brake_decel: tuple[float, float] = spec_field((3.0, 6.0), DECEL)
+    brake_duration: tuple[float, float] = spec_field((1.0, 4.0), DURATION)
+    cut_in_probability: float = spec_field(0.5, PROBABILITY)
+    cut_in_gap: tuple[float, float] = spec_field((10.0, 25.0), DISTANCE)
+    prefix = "traffic"
 
 
 class _JerkAction(ActionType):
@@ -173,22 +171,7 @@ class _JerkAction(ActionType):
         return BusVehicle
 
     def act(self, action: Any) -> None:
-        try:
-            u = float(action.item())
-        except AttributeError:
-            arr = np.asarray(action, dtype=np.float64).reshape(-1)
-            if arr.size != 1:
-                raise ValueError(f"action must hold exactly one value, got {action!r}") from None
-            u = float(arr[0])
-        except (ValueError, TypeError):
-            raise ValueError(f"action must hold exactly one number, got {action!r}") from None
-        if u != u or u == _INF or u == -_INF:
-            raise ValueError(f"action must be finite, got {action!r}")
-        self.clipped = False
-        if u > 1.0:
-            u, self.clipped = 1.0, True
-        elif u < -1.0:
-            u, self.clipped = -1.0, True
+        u, self.clipped = read_action(action)
         self.last_action[0] = u
         env = self.env
         env.vehicle.jerk_command = u * env.max_jerk
@@ -205,7 +188,7 @@ class _BusObservation(ObservationType):
         return self.env._observe()
 
 
-class BusTrafficEnv(AbstractEnv):
+class BusTrafficEnv(BusConfigured, AbstractEnv):
     """
     ## Description
 
@@ -240,10 +223,10 @@ class BusTrafficEnv(AbstractEnv):
 
     ## Rewards
 
-    BusDecel-v0's terms and weights (`config["reward"]`), `_rewards()` returns them unweighted,
-    with the comfort and safety integrals taken over the combined acceleration (sampled, see
-    `_combined_excess`). `info["cost"]`: collision + new passenger falls + 1 if the combined
-    acceleration exceeded a_max.
+    BusDecel-v0's terms and weights (`bus_env.reward`, `config["reward"]`), `_rewards()` (and
+    `info["rewards"]`) returns them unweighted, with the comfort and safety integrals taken over
+    the combined acceleration (sampled, see `bus_env.excess.combined_excess`). `info["cost"]`:
+    collision + new passenger falls + 1 if the combined acceleration exceeded a_max.
 
     ## Episode End
 
@@ -253,7 +236,8 @@ class BusTrafficEnv(AbstractEnv):
     ## Arguments
 
     `gym.make("BusTraffic-v0", config={...}, render_mode=None | "rgb_array" | "human")`; config
-    merged over `default_config()`, unknown keys and bad values are a ValueError naming them.
+    merged over `default_config()`, unknown keys and bad values are a ValueError naming the key
+    and its range (`bus_env.bus_config.BUS_KEYS`, `TRAFFIC_KEYS`).
     Besides BusDecel-v0's bus keys: `road` (pieces, see `bus_env.traffic_road.parse_road`),
     `lanes`, `lane_width`, `speed_limit` (cars' top speed, m/s), `terminal`, `terminal_margin`,
     `curvature_preview`, `corridor_margin`, `traffic` (`TrafficSpawn`), `obstacles`
@@ -271,21 +255,9 @@ class BusTrafficEnv(AbstractEnv):
     def default_config(cls) -> dict[str, Any]:
         """The default configuration (a fresh deep copy)."""
         return {
-            "dt": 0.1,
-            "max_jerk": 10.0,
-            "desired_speed": PAPER_NOMINAL_SPEED,
-            "initial_speed_ratio": [1.0, 1.0],
-            "sensor_range": 100.0,
-            "time_limit": 90.0,
-            "stop_tolerance": 1.0,
-            "contact_tolerance": 1e-3,
+            **bus_defaults(time_limit=90.0),
             "scenario": None,
-            "params": {},
-            "limits": {f.name: f.default for f in fields(PhysicalLimits)},
-            "actuator": "ideal",
-            "passengers": {},
             "lateral_passengers": {"foot_half_length_range": [0.14, 0.20]},
-            "reward": dict(_DEFAULT_REWARD),
             "road": [dict(p) for p in DEFAULT_ROAD],
             "lanes": 2,
             "lane_width": 4.0,
@@ -313,103 +285,47 @@ class BusTrafficEnv(AbstractEnv):
 
     def __init__(self, config: Mapping[str, Any] | None = None,
                  render_mode: str | None = None) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, "
-                             f"got {render_mode!r}")
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self._options: dict[str, Any] = {}
         self._report: dict[str, Any] | None = None
         super().__init__(dict(config) if config else None, render_mode)
 
     def configure(self, config: Mapping[str, Any] | None) -> None:
         """Merge ``config`` over the defaults, validate it and rebuild the components."""
-        cfg = _merge(self.default_config(), config or {}, open_keys=_OPEN_KEYS)
-        self.dt = _number("dt", cfg["dt"])
-        self.max_jerk = _number("max_jerk", cfg["max_jerk"])
-        self.desired_speed = _number("desired_speed", cfg["desired_speed"])
-        self.sensor_range = _number("sensor_range", cfg["sensor_range"])
-        self.time_limit = _number("time_limit", cfg["time_limit"])
-        self.stop_tolerance = _number("stop_tolerance", cfg["stop_tolerance"])
-        self.contact_tolerance = _number("contact_tolerance", cfg["contact_tolerance"],
-                                         allow_zero=True)
-        self.terminal_margin = _number("terminal_margin", cfg["terminal_margin"],
-                                       allow_zero=True)
-        self.corridor_margin = _number("corridor_margin", cfg["corridor_margin"],
-                                       allow_zero=True)
-        ratio = cfg["initial_speed_ratio"]
-        if isinstance(ratio, (int, float)) and not isinstance(ratio, bool):
-            ratio = [ratio, ratio]
-        if not isinstance(ratio, (list, tuple)) or len(ratio) != 2:
-            raise ValueError(f"config['initial_speed_ratio'] must be a [low, high] pair, "
-                             f"got {ratio!r}")
-        lo = _number("initial_speed_ratio", ratio[0], allow_zero=True)
-        hi = _number("initial_speed_ratio", ratio[1], allow_zero=True)
-        if lo > hi:
-            raise ValueError(f"config['initial_speed_ratio'] must have low <= high, got {ratio!r}")
-        self._ratio = (lo, hi)
-        if cfg["scenario"] is not None and cfg["scenario"] not in TRAFFIC_SCENARIOS:
-            raise ValueError(f"config['scenario']: unknown scenario {cfg['scenario']!r}; "
-                             f"valid: {', '.join(TRAFFIC_SCENARIOS)}")
-        if not isinstance(cfg["terminal"], bool):
-            raise ValueError(f"config['terminal'] must be a bool, got {cfg['terminal']!r}")
-        self.params = self._dataclass("params", cfg["params"], BusParams)
-        try:
-            self.limits = PhysicalLimits(**cfg["limits"])
-        except (ValueError, TypeError) as err:
-            raise ValueError(f"config['limits']: {err}") from None
-        try:
-            self.actuator = make_actuator(cfg["actuator"], self.params)
-        except ValueError as err:
-            raise ValueError(f"config['actuator']: {err}") from None
+        cfg = merge(self.default_config(), config or {}, _OPEN_KEYS)
+        self.apply_bus_config(cfg)
+        own = check_table(cfg, TRAFFIC_KEYS)
+        self.terminal_margin = own["terminal_margin"]
+        self.corridor_margin = own["corridor_margin"]
+        self._lateral_config = passenger_config("lateral_passengers", cfg["lateral_passengers"])
         self.traffic = TrafficSpawn.from_dict(cfg["traffic"])
         self.obstacle_spawn = ObstacleSpawn.from_dict(cfg["obstacles"])
         self.pedestrian_spawn = PedestrianSpawn.from_dict(cfg["pedestrians"])
-        for key, value in cfg["reward"].items():
-            _number(f"reward.{key}", value, allow_zero=True)
-        self._w = {k: float(v) for k, v in cfg["reward"].items()}
-        from lexbus.bus_env.passengers import PassengerConfig
-
-        self._passenger_config = self._passengers("passengers", cfg["passengers"],
-                                                  PassengerConfig)
-        self._lateral_config = self._passengers("lateral_passengers",
-                                                cfg["lateral_passengers"], PassengerConfig)
         # road
-        lanes = cfg["lanes"]
-        if isinstance(lanes, bool) or not isinstance(lanes, int) or lanes < 1:
-            raise ValueError(f"config['lanes'] must be an int >= 1, got {lanes!r}")
-        width = _number("lane_width", cfg["lane_width"])
+        width = own["lane_width"]
         if width < self.params.width:
             raise ValueError(f"config['lane_width'] ({width} m) must be at least the bus width "
                              f"({self.params.width} m)")
-        self.frame = RouteFrame(parse_road(cfg["road"]), lanes, width,
-                                _number("speed_limit", cfg["speed_limit"]))
+        self.frame = RouteFrame(parse_road(cfg["road"]), own["lanes"], width,
+                                own["speed_limit"])
         self._start_offset = self.params.length + 5.0
         self._stop_line = self.frame.length - self.terminal_margin
         if self._stop_line <= self._start_offset + 1.0:
             raise ValueError(f"config['road'] is {self.frame.length:.1f} m long, too short for "
                              f"the bus and the terminal_margin")
-        preview = cfg["curvature_preview"]
-        if (isinstance(preview, (str, bytes)) or not isinstance(preview, (list, tuple))
-                or len(preview) < 2):
-            raise ValueError(f"config['curvature_preview'] must be a list of >= 2 distances, "
-                             f"got {preview!r}")
-        dist = [_number(f"curvature_preview[{i}]", d, allow_zero=True)
-                for i, d in enumerate(preview)]
-        if any(b <= a for a, b in zip(dist, dist[1:], strict=False)):
-            raise ValueError(f"config['curvature_preview'] must increase strictly, got {preview!r}")
+        dist = own["curvature_preview"]
         self._preview = dist
         self._preview_ends = dist[1:] + [2.0 * dist[-1] - dist[-2]]
         # highway-env frequencies: one policy step = `substeps` simulation steps
         policy_hz = 1.0 / self.dt
-        if cfg["policy_frequency"] is not None:
-            f = _number("policy_frequency", cfg["policy_frequency"])
-            if abs(f - policy_hz) > 1e-9 * policy_hz:
-                raise ValueError(f"config['policy_frequency'] is 1/dt = {policy_hz:g} Hz "
-                                 f"(derived), got {f!r}")
-        sim = cfg["simulation_frequency"]
+        f = own["policy_frequency"]
+        if f is not None and abs(f - policy_hz) > 1e-9 * policy_hz:
+            raise ValueError(f"config['policy_frequency'] is 1/dt = {policy_hz:g} Hz "
+                             f"(derived), got {f!r}")
+        sim = own["simulation_frequency"]
         if sim is None:
             self._substeps = 1
         else:
-            sim = _number("simulation_frequency", sim)
             k = round(sim / policy_hz)
             if k < 1 or abs(k * policy_hz - sim) > 1e-6 * sim:
                 raise ValueError(f"config['simulation_frequency'] must be an integer multiple "
@@ -417,48 +333,10 @@ class BusTrafficEnv(AbstractEnv):
             self._substeps = int(k)
         cfg["policy_frequency"] = policy_hz
         cfg["simulation_frequency"] = policy_hz * self._substeps
-        for key in ("screen_width", "screen_height"):
-            v = cfg[key]
-            if isinstance(v, bool) or not isinstance(v, int) or v < 16:
-                raise ValueError(f"config['{key}'] must be an int >= 16, got {v!r}")
-        _number("scaling", cfg["scaling"])
-        cp = cfg["centering_position"]
-        if not isinstance(cp, (list, tuple)) or len(cp) != 2:
-            raise ValueError(f"config['centering_position'] must be a pair, got {cp!r}")
-        for i, c in enumerate(cp):
-            _number(f"centering_position[{i}]", c, allow_zero=True)
-        for key in ("show_trajectories", "render_agent", "real_time_rendering",
-                    "neighbour_vehicles_connected_lanes"):
-            if not isinstance(cfg[key], bool):
-                raise ValueError(f"config['{key}'] must be a bool, got {cfg[key]!r}")
         if cfg["offscreen_rendering"] is None:
             cfg["offscreen_rendering"] = self.render_mode != "human"
-        elif not isinstance(cfg["offscreen_rendering"], bool):
-            raise ValueError(f"config['offscreen_rendering'] must be a bool or None, "
-                             f"got {cfg['offscreen_rendering']!r}")
         self.config = cfg
         self._build()
-
-    @staticmethod
-    def _dataclass(name: str, value: Any, cls: type) -> Any:
-        if isinstance(value, cls):
-            return value
-        if not isinstance(value, Mapping):
-            raise ValueError(f"config['{name}'] must be a dict, got {value!r}")
-        known = {f.name for f in fields(cls)}
-        for key in value:
-            if key not in known:
-                raise ValueError(f"unknown config key '{name}.{key}'; valid: "
-                                 f"{', '.join(sorted(known))}")
-        return cls(**value)
-
-    def _passengers(self, name: str, value: Any, cls: type) -> Any:
-        if value is None:
-            return None
-        if not isinstance(value, Mapping):
-            raise ValueError(f"config['{name}'] must be a dict or None, got {value!r}")
-        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in value.items()}
-        return self._dataclass(name, kw, cls)
 
     def _build(self) -> None:
         lim, act = self.limits, self.actuator
@@ -471,9 +349,11 @@ class BusTrafficEnv(AbstractEnv):
         self.lateral_passengers = (PassengerPopulation(self._lateral_config, self.params)
                                    if self._lateral_config is not None else None)
         tr = self.traffic
-        self.observation_fields: tuple[str, ...] = OBSERVATION_FIELDS + tuple(
-            curvature_field(d) for d in self._preview)
+        preview_fields = tuple(curvature_field(d) for d in self._preview)
+        self.observation_fields: tuple[str, ...] = OBSERVATION_FIELDS + preview_fields
         self.observation_view = ObservationView(self.observation_fields)
+        self._packer = ObservationPacker(self.observation_fields, extra=preview_fields)
+        self._step_reward = StepReward(self.reward_weights, self.dt, self.params.mass)
         self._time_high = max(self.time_limit, _TIME_CAP) + self.dt
         low, high = observation_bounds(
             time_limit=self._time_high,
@@ -501,10 +381,6 @@ class BusTrafficEnv(AbstractEnv):
         self._observation_space = spaces.Box(low, high, dtype=np.float32)
         self._action_type = _JerkAction(self)
         self._observation_type = _BusObservation(self)
-        nf = len(self.observation_fields)
-        self._pack = struct.Struct(f"={nf}f").pack_into
-        self._buffer = bytearray(4 * nf)
-        self._obs = np.frombuffer(self._buffer, dtype=np.float32)
         self._v_des = self.desired_speed
         self._steps = 0
         self._max_steps = 1
@@ -547,7 +423,7 @@ class BusTrafficEnv(AbstractEnv):
             raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(TRAFFIC_SCENARIOS)}")
         limit = self.time_limit
         if "time_limit" in opts:
-            limit = _number("time_limit", opts["time_limit"])
+            limit = TIME_LIMIT.check("time_limit", opts["time_limit"])
             if limit + self.dt > self._time_high:
                 raise ValueError(f"options['time_limit'] must be at most "
                                  f"{self._time_high - self.dt:g} s (the observation bound)")
@@ -739,20 +615,11 @@ class BusTrafficEnv(AbstractEnv):
         frame = self.frame
         p = self.params
         if frame.peak_curvature(s_c0, bus.s_centre + 1e-9) == 0.0:
-            c_peak, c_time, c_area = _excess(segments, p.comfort_accel)
-            if c_peak > 0.0:
-                s_peak, s_time, s_area = _excess(segments, p.safety_accel)
-            else:
-                s_peak = s_time = s_area = 0.0
+            comfort, safety = limit_excess(segments, p.comfort_accel, p.safety_accel)
             lat_peak = 0.0
         else:
-            c_peak, c_time, c_area, lat_peak = _combined_excess(segments, s_c0, v0, frame,
-                                                                p.comfort_accel)
-            if c_peak > 0.0:
-                s_peak, s_time, s_area, _ = _combined_excess(segments, s_c0, v0, frame,
-                                                             p.safety_accel)
-            else:
-                s_peak = s_time = s_area = 0.0
+            comfort, safety, lat_peak = combined_limit_excess(
+                segments, s_c0, v0, frame.curvature_at, p.comfort_accel, p.safety_accel)
         steps = falls = 0
         margin = 1.0
         if self.passengers is not None:
@@ -782,13 +649,17 @@ class BusTrafficEnv(AbstractEnv):
             self._spawn_obstacle(t1)
         self._report = {
             "segments": segments, "dx": dyn.position - x0, "collision": collision,
-            "collision_kind": kind, "impact_speed": impact, "comfort": (c_peak, c_time, c_area),
-            "safety": (s_peak, s_time, s_area), "lateral_peak": lat_peak,
+            "collision_kind": kind, "impact_speed": impact, "comfort": comfort,
+            "safety": safety, "lateral_peak": lat_peak,
             "passenger_steps": steps + lat_steps, "passenger_falls": falls + lat_falls,
             "lateral_steps": lat_steps, "lateral_falls": lat_falls, "margin": margin,
             "arrived": arrived, "overshoot": overshoot, "missed": missed,
             "stop_error": stop_error, "end_of_road": front >= frame.length, "stop_jolt": jolt,
         }
+        self._report["terms"] = self._step_reward.terms(
+            self._v_des, dyn.position - x0, float(self.action_type.last_action[0]), comfort[2],
+            safety[2], steps + lat_steps, falls + lat_falls, collision, impact, False, missed,
+            arrived)
 
     def _lateral_segments(self, segments: list[Segment], s0: float, v0: float
                           ) -> list[Segment]:
@@ -857,7 +728,7 @@ class BusTrafficEnv(AbstractEnv):
                     if o.state in ("waiting", "walking") and o.lat > o.lat_in:
                         # the distance they will have as an obstacle once in the corridor
                         d = s - hl - front - bus_over - hl * hw * abs(
-                            frame.curvature_at(s)) - _BODY_MARGIN
+                            frame.curvature_at(s)) - BODY_MARGIN
                         if 0.0 <= d <= R:
                             peds.append((d, o.remaining()))
                         continue
@@ -875,7 +746,7 @@ class BusTrafficEnv(AbstractEnv):
                         collision, kind = True, self._kind(o)
                         impact = max(0.0, self.dynamics.speed - speed)
                 # sensed distance: conservative for the rectangles' corners (see bus_over)
-                d -= bus_over + hl * hw * abs(frame.curvature_at(s)) + hw * sn + _BODY_MARGIN
+                d -= bus_over + hl * hw * abs(frame.curvature_at(s)) + hw * sn + BODY_MARGIN
                 if d < best_d:
                     best_d, best = d, (o, speed)
         self._scan_result = {"distance": best_d, "nearest": best, "pedestrians": sorted(peds),
@@ -914,50 +785,37 @@ class BusTrafficEnv(AbstractEnv):
         peds = scan["pedestrians"]
         p_p, (p_d, p_t) = (1.0, peds[0]) if peds else (0.0, (R, 0.0))
         q_p, (q_d, q_t) = (1.0, peds[1]) if len(peds) > 1 else (0.0, (R, 0.0))
-        t = self._steps * self.dt
-        self._pack(self._buffer, 0, t, dyn.speed, dyn.accel, self._v_des, o_p, o_d, o_v, o_a,
-                   o_pers, o_veh, s_p, s_d, 0.0, R, 0.0, 0.0, p_p, p_d, p_t, 0.0, s_term, 0.0,
-                   dyn.accel_command, dyn.applied_jerk if self._steps else 0.0, dyn.position,
-                   q_p, q_d, q_t, *self._preview_values(bus.s_centre))
-        return self._obs.copy()
+        seen = WorldReading(
+            obstacle_present=o_p, obstacle_distance=o_d, obstacle_speed=o_v, obstacle_accel=o_a,
+            obstacle_is_person=o_pers, obstacle_is_vehicle=o_veh,
+            stop_present=s_p, stop_distance=s_d,
+            light_present=0.0, light_distance=R, light_is_red=0.0, light_time_to_change=0.0,
+            pedestrian_present=p_p, pedestrian_distance=p_d, pedestrian_time_to_step_in=p_t,
+            light_is_amber=0.0, stop_is_terminal=s_term, dwell_remaining=0.0,
+            pedestrian2_present=q_p, pedestrian2_distance=q_d, pedestrian2_time_to_step_in=q_t)
+        return self._packer.pack(self._steps * self.dt, dyn.speed, dyn.accel, self._v_des,
+                                 dyn.accel_command, dyn.applied_jerk if self._steps else 0.0,
+                                 dyn.position, seen, self._preview_values(bus.s_centre))
 
-    def _preview_values(self, s_c: float) -> list[float]:
+    def _preview_values(self, s_c: float) -> tuple[float, ...]:
+        """The curvature preview fields (1/m) from the bus centre at ``s_c`` (m)."""
         peak = self.frame.peak_curvature
-        return [peak(s_c + a, s_c + b) for a, b in zip(self._preview, self._preview_ends,
-                                                        strict=True)]
+        return tuple([peak(s_c + a, s_c + b) for a, b in zip(self._preview, self._preview_ends,
+                                                              strict=True)])
 
     # ------------------------------------------------------------------ rewards and ends
+    def _terms(self) -> RewardTerms:
+        """The unweighted reward terms of the last step (``bus_env.reward``)."""
+        r = self._report
+        return NO_TERMS if r is None else r["terms"]
+
     def _rewards(self, action: Any) -> dict[str, float]:
         """The unweighted reward terms of the last step (signed: positive is good)."""
-        r = self._report
-        if r is None:
-            return {k: 0.0 for k in self._w}
-        dt = self.dt
-        v_des = self._v_des
-        vbar = r["dx"] / dt
-        u = float(self.action_type.last_action[0])
-        energy = 0.0
-        if r["collision"]:
-            energy = 0.5 * self.params.mass * r["impact_speed"] ** 2 * 1e-6
-        return {
-            "progress": dt * min(vbar, v_des) / v_des,
-            "overspeed": -dt * max(0.0, vbar - v_des) / v_des,
-            "comfort": -r["comfort"][2],
-            "safety": -r["safety"][2],
-            "jerk": -dt * u * u,
-            "passenger_step": -float(r["passenger_steps"]),
-            "passenger_fall": -float(r["passenger_falls"]),
-            "collision": -1.0 if r["collision"] else 0.0,
-            "collision_energy": -energy,
-            "red_light": 0.0,
-            "missed_stop": -1.0 if r["missed"] else 0.0,
-            "arrival": 1.0 if r["arrived"] else 0.0,
-        }
+        return self._terms()._asdict()
 
     def _reward(self, action: Any) -> float:
         """BusDecel-v0's reward: the weighted sum of :meth:`_rewards`."""
-        w = self._w
-        return float(sum(w[k] * v for k, v in self._rewards(action).items()))
+        return self._step_reward.weighted(self._terms())
 
     def _is_terminated(self) -> bool:
         r = self._report
@@ -982,8 +840,7 @@ class BusTrafficEnv(AbstractEnv):
                     "cost": 0.0}
         kappa = self.frame.curvature_at(bus.s_centre)
         lat = dyn.speed * dyn.speed * kappa
-        cost = float(r["passenger_falls"]) + (1.0 if r["safety"][1] > 0.0 else 0.0) \
-            + (1.0 if r["collision"] else 0.0)
+        cost = step_cost(r["passenger_falls"], r["safety"][1], r["collision"])
         new_events = [e for e in self.road.events if e["time"] > (self._steps - 1) * self.dt
                       - 1e-9]
         return {
@@ -1034,8 +891,7 @@ class BusTrafficEnv(AbstractEnv):
     def render(self) -> np.ndarray | None:
         """highway-env's ``EnvViewer`` (``rgb_array`` or ``human``)."""
         if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode= to "
-                            "gym.make (\"rgb_array\" or \"human\")")
+            warn_no_render_mode()
             return None
         if self.road is None:
             raise RuntimeError("call reset() before render()")

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import lexbus  # noqa: F401  (registers BusDecel-v0)
-from lexbus.bus_env.env import BusDecelEnv, _excess
+from lexbus.bus_env.env import BusDecelEnv
+from lexbus.bus_env.excess import accel_excess
 from lexbus.bus_env.observation import ObservationView
 
 REFERENCE = Path(__file__).resolve().parent / "data" / "paper_plans.json"
@@ -222,15 +223,22 @@ def test_config_merges_nested_dicts_over_defaults() -> None:
 
 
 # ------------------------------------------------------------------ episodes, rewards
-def test_collision_with_the_fig5_object_terminates_with_impact_energy() -> None:
+def coast(scenario: str, steps: int = 100) -> list[tuple[float, bool, bool, dict[str, Any]]]:
+    """(reward, terminated, truncated, info) of each step of a named scenario at jerk 0, until
+    it terminates, without passengers."""
     env = gym.make("BusDecel-v0", config={"passengers": None})
-    env.reset(seed=0, options={"scenario": "paper-fig5"})
-    total = 0.0
-    for _ in range(100):
+    env.reset(seed=0, options={"scenario": scenario})
+    out = []
+    for _ in range(steps):
         _, reward, term, trunc, info = env.step(act(0.0))
-        total += reward
+        out.append((float(reward), term, trunc, info))
         if term:
             break
+    return out
+
+
+def test_collision_with_the_fig5_object_terminates_with_impact_energy() -> None:
+    reward, term, trunc, info = coast("paper-fig5")[-1]
     assert term and not trunc
     assert info["collision"] and info["collision_kind"] == "object"
     assert info["impact_speed"] == pytest.approx(11.11)
@@ -243,11 +251,8 @@ def test_collision_with_the_fig5_object_terminates_with_impact_energy() -> None:
 
 
 def test_red_light_is_a_violation_not_a_collision() -> None:
-    env = gym.make("BusDecel-v0", config={"passengers": None})
-    env.reset(seed=0, options={"scenario": "paper-fig3"})
     violations = 0
-    for _ in range(100):
-        _, reward, term, trunc, info = env.step(act(0.0))
+    for _, term, _, info in coast("paper-fig3"):
         violations += info["red_light_violation"]
         assert not info["collision"] and not term
         if info["red_light_violation"]:
@@ -321,12 +326,12 @@ def test_passenger_counts_reach_info_and_reward() -> None:
 
 def test_excess_is_exact_for_linear_ramps() -> None:
     # ramp 0 -> -3 over 1 s: above 1.23 for (3 - 1.23)/3 s, area (3 - 1.23)^2 / (2 * 3)
-    peak, above, area = _excess([(1.0, 0.0, -3.0)], 1.23)
+    peak, above, area = accel_excess([(1.0, 0.0, -3.0)], 1.23)
     assert peak == pytest.approx(1.77)
     assert above == pytest.approx(1.77 / 3.0)
     assert area == pytest.approx(1.77**2 / 6.0)
-    assert _excess([(1.0, -1.0, 0.2)], 1.23) == (0.0, 0.0, 0.0)
-    peak, above, area = _excess([(0.5, -2.0, 0.0), (0.5, 2.0, 0.0)], 1.0)
+    assert accel_excess([(1.0, -1.0, 0.2)], 1.23) == (0.0, 0.0, 0.0)
+    peak, above, area = accel_excess([(0.5, -2.0, 0.0), (0.5, 2.0, 0.0)], 1.0)
     assert (peak, above, area) == (pytest.approx(1.0), pytest.approx(1.0), pytest.approx(1.0))
 
 

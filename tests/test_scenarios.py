@@ -10,6 +10,7 @@ import pytest
 
 import lexbus  # noqa: F401
 from lexbus.bus_env import scenario as sc
+from lexbus.bus_env.observation import WorldReading
 from lexbus.bus_env.scenario import (
     SCENARIO_NAMES,
     BusStop,
@@ -130,12 +131,33 @@ def test_sensor_range_limits_what_is_seen() -> None:
     w = World("t", 1000.0, 50.0, 1.0, obstacles=[Obstacle(60.0, "object")],
               lights=[TrafficLight(70.0, 10.0, 3.0, 10.0)], pedestrians=[Pedestrian(80.0, 1.0)])
     o = w.observe(0.0, 0.0)
-    assert o[0] == 0.0 and o[1] == 50.0  # obstacle beyond range
-    assert o[8] == 0.0 and o[12] == 0.0
+    assert o.obstacle_present == 0.0 and o.obstacle_distance == 50.0  # obstacle beyond range
+    assert o.light_present == 0.0 and o.pedestrian_present == 0.0
     o = w.observe(0.0, 15.0)
-    assert o[0] == 1.0 and o[1] == pytest.approx(45.0)
+    assert o.obstacle_present == 1.0 and o.obstacle_distance == pytest.approx(45.0)
     o = w.observe(0.0, 35.0)
-    assert o[8] == 1.0 and o[9] == pytest.approx(35.0) and o[12] == 1.0
+    assert o.light_present == 1.0 and o.light_distance == pytest.approx(35.0)
+    assert o.pedestrian_present == 1.0
+
+
+def test_observe_names_the_next_two_pedestrians_on_the_sidewalk() -> None:
+    peds = [Pedestrian(20.0, 1.5), Pedestrian(40.0, 2.5), Pedestrian(60.0, 0.5),
+            Pedestrian(5.0, 9.0)]
+    w = World("t", 500.0, 100.0, 1.0, pedestrians=peds)
+    o = w.observe(0.0, 10.0)  # the one at 5 m is behind the bus front
+    assert isinstance(o, WorldReading)
+    assert (o.pedestrian_present, o.pedestrian_distance, o.pedestrian_time_to_step_in) == (
+        1.0, 10.0, 1.5)
+    assert (o.pedestrian2_present, o.pedestrian2_distance, o.pedestrian2_time_to_step_in) == (
+        1.0, 30.0, 2.5)
+    o = w.observe(0.0, 45.0)
+    assert (o.pedestrian_present, o.pedestrian_distance, o.pedestrian_time_to_step_in) == (
+        1.0, 15.0, 0.5)
+    assert (o.pedestrian2_present, o.pedestrian2_distance, o.pedestrian2_time_to_step_in) == (
+        0.0, 100.0, 0.0)
+    o = w.observe(0.0, 65.0)
+    assert (o.pedestrian_present, o.pedestrian_distance, o.pedestrian_time_to_step_in) == (
+        0.0, 100.0, 0.0)
 
 
 def test_traffic_light_phases() -> None:
@@ -190,8 +212,9 @@ def test_pedestrian_who_steps_in_becomes_a_person_obstacle() -> None:
     assert states[0] == "walking" and states[-1] == "in_lane"
     assert [o.kind for o in w.obstacles] == ["pedestrian"]
     o = w.observe(t, 25.0)
-    assert o[0] == 1.0 and o[1] == pytest.approx(35.0) and o[4] == 1.0
-    assert o[12] == 0.0  # no longer on the sidewalk
+    assert o.obstacle_present == 1.0 and o.obstacle_distance == pytest.approx(35.0)
+    assert o.obstacle_is_person == 1.0
+    assert o.pedestrian_present == 0.0  # no longer on the sidewalk
     for _ in range(60):  # it crosses and leaves after its clear time
         w.step(t, 0.1, 25.0, 0.0, segs, 25.0, 0.0, True, 0.1)
         t += 0.1
@@ -200,7 +223,8 @@ def test_pedestrian_who_steps_in_becomes_a_person_obstacle() -> None:
 
 def test_bus_stop_is_served_after_its_dwell_and_then_no_stop_line() -> None:
     w = World("t", 500.0, 100.0, 1.0, bus_stops=[BusStop(50.0, dwell=2.0)])
-    assert w.observe(0.0, 30.0)[6:8] == (1.0, pytest.approx(20.0))
+    o = w.observe(0.0, 30.0)
+    assert (o.stop_present, o.stop_distance) == (1.0, pytest.approx(20.0))
     segs = [(0.1, 0.0, 0.0)]
     served = []
     for k in range(25):
@@ -211,7 +235,7 @@ def test_bus_stop_is_served_after_its_dwell_and_then_no_stop_line() -> None:
     assert served.index(True) == 19  # 20 periods of 0.1 s = the 2 s dwell
     assert sum(served) == 1
     o = w.observe(3.0, 49.6)
-    assert (o[6], o[7]) == (0.0, 100.0)  # the next stop line, the terminal, is out of range
+    assert (o.stop_present, o.stop_distance) == (0.0, 100.0)  # the terminal is out of range
 
 
 def test_bus_stop_passed_without_stopping_is_missed() -> None:
