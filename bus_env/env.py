@@ -20,6 +20,7 @@ from lexbus.bus_env.bus_config import BUS_OPEN_KEYS, TIME_LIMIT, BusConfigured, 
 from lexbus.bus_env.config import Choice, Integer, Real, Spec, check_table, merge
 from lexbus.bus_env.dynamics import LongitudinalDynamics
 from lexbus.bus_env.excess import ACCEL_LIMIT_TOLERANCE, limit_excess
+from lexbus.bus_env.fall_cause import CauseTracker, FallCauseRules
 from lexbus.bus_env.gym_api import check_render_mode, read_action, warn_no_render_mode
 from lexbus.bus_env.observation import (
     OBSERVATION_FIELDS,
@@ -302,6 +303,8 @@ class BusDecelEnv(BusConfigured, gym.Env):
         self.dynamics.reset(0.0, v0, 0.0, r_noise)
         if self.passengers is not None:
             self.passengers.reset(r_pass)
+        self._causes = CauseTracker(FallCauseRules.from_params(self.params), self.dt)
+        self._causes.reset(0.0, v0)
         obs = self._observe()
         dyn = self.dynamics
         info = {"time": 0.0, "position": dyn.position, "speed": dyn.speed, "accel": dyn.accel,
@@ -335,6 +338,7 @@ class BusDecelEnv(BusConfigured, gym.Env):
             p_steps, p_falls, p_margin = rep.new_steps, rep.new_falls, rep.min_margin
         else:
             p_steps, p_falls, p_margin = 0, 0, 1.0
+        cause = self._causes.update(dyn.accel, jerk, dyn.speed, p_steps + p_falls)
         reward = self._step_reward.total(self._v_des, x1 - x0, u, c_area, s_area, p_steps,
                                          p_falls, ev.collision, ev.impact_speed, ev.red_light,
                                          ev.stop_missed or ev.terminal_overshoot, ev.arrived)
@@ -362,6 +366,7 @@ class BusDecelEnv(BusConfigured, gym.Env):
             "passenger_steps": p_steps,
             "passenger_falls": p_falls,
             "passenger_min_margin": p_margin,
+            "passenger_event_cause": cause,
             "action_clipped": clipped,
             "red_light_violation": ev.red_light,
             "stop_served": ev.stop_served,

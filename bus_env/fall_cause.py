@@ -19,8 +19,11 @@ happened. The causes, tested in this order (the first that holds wins):
 ``braking_onset``
     the braking stayed within a_c but its onset was abrupt: a jerk below
     ``-onset_jerk`` (m/s³) while braking;
+``braking_within_a_c``
+    a smooth braking within the comfort limit (beyond ``onset_accel``) that this passenger
+    could not hold (a_c is the limit of an upright unsupported passenger, Sec. II);
 ``other``
-    none of the above (e.g. a slow, comfortable deceleration that this passenger could not hold).
+    none of the above.
 
 The classification is a diagnosis, not a model input: it changes nothing in the simulation.
 """
@@ -28,15 +31,18 @@ The classification is a diagnosis, not a model input: it changes nothing in the 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from lexbus.bus_env.params import BusParams
 
-#: Every cause, in the order of precedence of :meth:`FallCauseRules.classify`.
+#: Every cause, in the order of precedence of :meth:`FallCauseRules.classify`; ``lateral``
+#: (BusTraffic-v0 only) is a loss of balance of a passenger standing sideways, in a curve.
 CAUSES: tuple[str, ...] = ("stop_jolt", "braking_above_a_max", "braking_above_a_c",
-                           "oscillation", "launch", "braking_onset", "other")
+                           "oscillation", "launch", "braking_onset", "braking_within_a_c",
+                           "other", "lateral")
 
 
 @dataclass(frozen=True)
@@ -110,6 +116,8 @@ class FallCauseRules:
             return "launch"
         if np.any((j < -self.onset_jerk) & (a < 0)):
             return "braking_onset"
+        if braking > self.onset_accel:
+            return "braking_within_a_c"
         return "other"
 
     def _reversals(self, a: np.ndarray) -> int:
@@ -118,30 +126,27 @@ class FallCauseRules:
         return int(np.count_nonzero(np.diff(np.sign(big)) != 0)) if big.size > 1 else 0
 
 
-class MotionHistory:
-    """The last ``capacity`` env steps of bus motion (a ring buffer of accel, jerk, speed)."""
+class CauseTracker:
+    """What an env keeps to give every step with a loss of balance its cause.
 
-    def __init__(self, capacity: int) -> None:
-        if capacity < 1:
-            raise ValueError(f"MotionHistory capacity must be >= 1, got {capacity}")
-        self._data = np.zeros((3, capacity))
-        self._next = 0
-        self._size = 0
+    ``update`` is called once per env step with the bus state at its end (cheap: one deque
+    append); the classification runs only on steps where someone stepped or fell.
+    """
 
-    def clear(self) -> None:
-        self._next = self._size = 0
+    def __init__(self, rules: FallCauseRules, dt: float) -> None:
+        self.rules = rules
+        self._history: deque[tuple[float, float, float]] = deque(
+            maxlen=max(1, int(math.ceil(rules.window / dt - 1e-9)) + 1))
 
-    def push(self, accel: float, jerk: float, speed: float) -> None:
-        d = self._data
-        d[0, self._next], d[1, self._next], d[2, self._next] = accel, jerk, speed
-        self._next = (self._next + 1) % d.shape[1]
-        self._size = min(self._size + 1, d.shape[1])
+    def reset(self, accel: float, speed: float) -> None:
+        """Forget the past: the bus at rest or cruising in ``accel`` (m/s²) at ``speed``."""
+        self._history.clear()
+        self._history.append((accel, 0.0, speed))
 
-    def window(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(accel, jerk, speed), oldest first."""
-        cap = self._data.shape[1]
-        order = (np.arange(self._size) + (self._next - self._size)) % cap
-        return self._data[0, order], self._data[1, order], self._data[2, order]
-
-    def __len__(self) -> int:
-        return self._size
+    def update(self, accel: float, jerk: float, speed: float, events: int) -> str:
+        """Record one step; the cause of its ``events`` (steps + falls), or "" without any."""
+        self._history.append((accel, jerk, speed))
+        if not events:
+            return ""
+        a, j, v = np.array(self._history).T
+        return self.rules.classify(a, j, v)

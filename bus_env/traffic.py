@@ -45,6 +45,7 @@ from lexbus.bus_env.config import (
 )
 from lexbus.bus_env.dynamics import LongitudinalDynamics, Segment
 from lexbus.bus_env.excess import combined_limit_excess, limit_excess
+from lexbus.bus_env.fall_cause import CauseTracker, FallCauseRules
 from lexbus.bus_env.gym_api import check_render_mode, read_action, warn_no_render_mode
 from lexbus.bus_env.observation import (
     OBSERVATION_FIELDS,
@@ -447,6 +448,8 @@ class BusTrafficEnv(BusConfigured, AbstractEnv):
             self.passengers.reset(r_pass)
         if self.lateral_passengers is not None:
             self.lateral_passengers.reset(r_lat)
+        self._causes = CauseTracker(FallCauseRules.from_params(self.params), self.dt)
+        self._causes.reset(0.0, v0)
         bus = BusVehicle(road, self.dynamics, self._start_offset, self.params.length,
                          self.params.width)
         road.vehicles.append(bus)
@@ -630,6 +633,10 @@ class BusTrafficEnv(BusConfigured, AbstractEnv):
             rep = self.lateral_passengers.step(self._lateral_segments(segments, s_c0, v0))
             lat_steps, lat_falls = rep.new_steps, rep.new_falls
             margin = min(margin, rep.min_margin)
+        # one cause per step: the longitudinal passengers' (bus motion), else "lateral"
+        cause = self._causes.update(dyn.accel, dyn.applied_jerk, dyn.speed, steps + falls)
+        if not cause and lat_steps + lat_falls:
+            cause = "lateral"
         # events
         collision, kind, impact = scan["collision"], scan["collision_kind"], scan["impact"]
         if bus.crashed and not collision:  # highway-env's polygons touched (e.g. side swipe)
@@ -653,6 +660,7 @@ class BusTrafficEnv(BusConfigured, AbstractEnv):
             "safety": safety, "lateral_peak": lat_peak,
             "passenger_steps": steps + lat_steps, "passenger_falls": falls + lat_falls,
             "lateral_steps": lat_steps, "lateral_falls": lat_falls, "margin": margin,
+            "cause": cause,
             "arrived": arrived, "overshoot": overshoot, "missed": missed,
             "stop_error": stop_error, "end_of_road": front >= frame.length, "stop_jolt": jolt,
         }
@@ -863,6 +871,7 @@ class BusTrafficEnv(BusConfigured, AbstractEnv):
             "passenger_steps": r["passenger_steps"],
             "passenger_falls": r["passenger_falls"],
             "passenger_min_margin": r["margin"],
+            "passenger_event_cause": r["cause"],
             "lateral_passenger_steps": r["lateral_steps"],
             "lateral_passenger_falls": r["lateral_falls"],
             "action_clipped": self.action_type.clipped,

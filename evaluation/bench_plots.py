@@ -4,6 +4,7 @@
   confidence half-widths of :func:`lexbus.evaluation.metrics.aggregate` as error bars;
 * ``comfort-vs-safety.png``: per controller and suite, time above the comfort limit against
   the collision rate and passenger falls (lower left is better on both);
+* ``falls-by-cause.png``: falls and recovery steps per controller, stacked by their cause;
 * ``trajectories-<suite>.png``: speed and acceleration of every controller in the suite's first
   episode (the same seed for all), with the comfort and safety limits.
 """
@@ -21,6 +22,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from lexbus.bus_env.fall_cause import CAUSES  # noqa: E402
 from lexbus.bus_env.params import BusParams  # noqa: E402
 from lexbus.evaluation.registry import CONTROLLERS  # noqa: E402
 
@@ -157,11 +159,38 @@ def draw_trajectories(trajectories: dict[tuple[str, str], dict[int, dict[str, li
     return path
 
 
+def draw_falls_by_cause(rows: list[dict[str, Any]], path: Path) -> Path:
+    """Passenger falls and recovery steps per episode, per controller (mean over its suites),
+    stacked by cause (:mod:`lexbus.bus_env.fall_cause`)."""
+    controllers = _ordered(r["controller"] for r in rows)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharex=True)
+    x = np.arange(len(controllers))
+    cmap = plt.get_cmap("tab10")
+    for ax, key, label in ((axes[0], "falls_by_cause", "passenger falls / episode"),
+                           (axes[1], "steps_by_cause", "recovery steps / episode")):
+        bottom = np.zeros(len(controllers))
+        for k, cause in enumerate(CAUSES):
+            vals = np.array([np.mean([r.get(key, {}).get(cause, 0.0) for r in rows
+                                      if r["controller"] == c]) for c in controllers])
+            ax.bar(x, vals, 0.7, bottom=bottom, color=cmap(k % 10), label=cause)
+            bottom += vals
+        ax.set_xticks(x, controllers, rotation=35, ha="right", fontsize=7)
+        ax.set_ylabel(label, fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.suptitle("why passengers lose balance (means over the suites)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def draw_all(result: Any, folder: Path) -> list[Path]:
     """Every figure of a :class:`lexbus.evaluation.benchmark.BenchmarkResult` into ``folder``."""
     folder.mkdir(parents=True, exist_ok=True)
     paths = [draw_metric_bars(result.rows, folder / "metrics.png"),
-             draw_comfort_safety(result.rows, folder / "comfort-vs-safety.png")]
+             draw_comfort_safety(result.rows, folder / "comfort-vs-safety.png"),
+             draw_falls_by_cause(result.rows, folder / "falls-by-cause.png")]
     for suite in dict.fromkeys(r["suite"] for r in result.rows):
         p = draw_trajectories(result.trajectories, suite, folder / f"trajectories-{suite}.png")
         if p is not None:

@@ -403,6 +403,17 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
+def _flatten(row: dict[str, Any]) -> dict[str, Any]:
+    """A row with its dict values (``falls_by_cause``, ...) as ``key.subkey`` columns."""
+    out: dict[str, Any] = {}
+    for k, v in row.items():
+        if isinstance(v, dict):
+            out.update({f"{k}.{sub}": x for sub, x in v.items()})
+        else:
+            out[k] = v
+    return out
+
+
 def write_results(result: BenchmarkResult, out: Path, command: str,
                   json_path: Path | None = None, plots: bool = True) -> list[Path]:
     """Write JSON, CSVs, the Markdown table, the command line and the figures under ``out``."""
@@ -415,10 +426,11 @@ def write_results(result: BenchmarkResult, out: Path, command: str,
         p.write_text(json.dumps(rows, indent=1) + "\n")
         written.append(p)
     if rows:
+        flat = [_flatten(r) for r in rows]
         with open(out / "results.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w = csv.DictWriter(fh, fieldnames=list(flat[0]))
             w.writeheader()
-            w.writerows(rows)
+            w.writerows(flat)
         written.append(out / "results.csv")
     if result.episodes:
         eps = [e.as_dict() for e in result.episodes]

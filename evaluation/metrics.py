@@ -19,6 +19,8 @@ Definitions (units in brackets):
   integral of |a| - a_c over it, exact over each step; ``safety_excess_time`` [s],
   ``safety_excess_area`` [m/s] the same above a_max;
 * ``passenger_steps``, ``passenger_falls``: recovery steps and falls of standing passengers;
+  ``falls_by_cause``, ``steps_by_cause``: the same split by the cause the env attributes to
+  each loss of balance (``info["passenger_event_cause"]``, :mod:`lexbus.bus_env.fall_cause`);
 * ``jerk_rms``, ``jerk_peak`` [m/s^3] of the applied jerk;
 * ``stop_jolt`` [m/s^2]: the largest |a| just before the bus came to rest (the sudden drop of
   deceleration at a stop, Sec. VI);
@@ -47,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from lexbus.bus_env.fall_cause import CAUSES
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers.closed_loop import LeadVehicle
 from lexbus.controllers.defensive import step_in_region
@@ -95,9 +98,15 @@ class EpisodeMetrics:
     region_v_time: float
     shield_interventions: float
     decision_ms: list[float] = field(default_factory=list, repr=False)
+    falls_by_cause: dict[str, float] = field(default_factory=lambda: dict.fromkeys(CAUSES, 0.0))
+    steps_by_cause: dict[str, float] = field(default_factory=lambda: dict.fromkeys(CAUSES, 0.0))
 
     def as_dict(self, with_decisions: bool = False) -> dict[str, Any]:
+        """Flat: the per-cause counts as ``falls_by_cause.<cause>`` / ``steps_by_cause.<cause>``."""
         d = asdict(self)
+        for key in ("falls_by_cause", "steps_by_cause"):
+            for cause, value in d.pop(key).items():
+                d[f"{key}.{cause}"] = value
         if not with_decisions:
             d.pop("decision_ms")
             ms = np.asarray(self.decision_ms)
@@ -298,6 +307,7 @@ class EpisodeRecorder:
         self.impact_speed = math.nan
         self.arrived = False
         self.decisions: list[float] = []
+        self.by_cause = {"falls": dict.fromkeys(CAUSES, 0.0), "steps": dict.fromkeys(CAUSES, 0.0)}
         self._last_obs = np.asarray(obs).tolist()
         if self.judge is not None:
             self.judge.start(self._last_obs, info)
@@ -333,6 +343,10 @@ class EpisodeRecorder:
         for key in ("comfort_excess_time", "comfort_excess_area", "safety_excess_time",
                     "safety_excess_area", "passenger_steps", "passenger_falls"):
             s[key] += float(info.get(key, 0.0))
+        cause = info.get("passenger_event_cause")
+        if cause:
+            self.by_cause["falls"][cause] += float(info.get("passenger_falls", 0.0))
+            self.by_cause["steps"][cause] += float(info.get("passenger_steps", 0.0))
         s["shield_interventions"] += float(bool(info.get("shield_active", False)))
         s["red_light_violations"] += float(bool(info.get("red_light_violation", False)))
         jerk = float(info.get("jerk", 0.0))
@@ -385,6 +399,8 @@ class EpisodeRecorder:
             region_v_time=s["region_v_time"],
             shield_interventions=s["shield_interventions"],
             decision_ms=self.decisions,
+            falls_by_cause=dict(self.by_cause["falls"]),
+            steps_by_cause=dict(self.by_cause["steps"]),
         )
 
 
@@ -419,4 +435,7 @@ def aggregate(episodes: Sequence[EpisodeMetrics]) -> dict[str, Any]:
     row["decisions"] = int(ms.size)
     row["decision_ms_median"] = float(np.median(ms)) if ms.size else math.nan
     row["decision_ms_p99"] = float(np.percentile(ms, 99)) if ms.size else math.nan
+    for key in ("falls_by_cause", "steps_by_cause"):  # cause -> mean per episode
+        row[key] = {c: float(np.mean([getattr(e, key).get(c, 0.0) for e in episodes]))
+                    for c in CAUSES}
     return row
