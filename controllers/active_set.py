@@ -149,25 +149,8 @@ def solve_active_set(
     """
     x = np.array(x0, dtype=float)
     m = C.shape[0]
-    Cx = C @ x
-    is_eq = lower == upper
-    fin_u = np.isfinite(upper)
-    fin_l = np.isfinite(lower)
-    # A hinted bound counts as active only when x0 is at it up to round-off: a looser test
-    # would hold rows at their current value instead of at their bound, and LexQP's bands are
-    # of the order of 1e-9, far above round-off.
-    bound_scale = 1.0 + np.abs(np.where(fin_u, upper, 0.0)) + np.abs(np.where(fin_l, lower, 0.0))
-    act_tol = 1e-3 * tol * bound_scale
     # Initial working set: equalities, then hinted rows active at x0, independent of the others.
-    candidates: list[tuple[int, int]] = [(int(i), 0) for i in np.flatnonzero(is_eq)]
-    if working_set:
-        seen = {i for i, _ in candidates}
-        for i, side in working_set:
-            if i < m and side != 0 and i not in seen:
-                bound = upper[i] if side > 0 else lower[i]
-                if abs(Cx[i] - bound) <= act_tol[i]:
-                    candidates.append((i, side))
-                    seen.add(i)
+    candidates = _start_candidates(lower, upper, working_set, tol, C @ x)
     W, q0, r0 = _memo(cache, ("initial", tuple(candidates)),
                       lambda: _initial_rows(C, candidates))
     # One-sided form of the finite bounds for the ratio test: G x <= h (see
@@ -183,6 +166,38 @@ def solve_active_set(
         int(max_iter), row_scale, 1e-10, q0, r0,
     )
     return ActiveSetResult(x, _working_rows(rows, sides, k), int(iterations), bool(converged))
+
+
+def _start_candidates(lower: np.ndarray, upper: np.ndarray,
+                      working_set: list[tuple[int, int]] | None, tol: float,
+                      at: np.ndarray | None = None) -> list[tuple[int, int]]:
+    """The initial working set's candidates (index, side): the equalities (side 0), then the
+    hinted rows of ``working_set`` that are active at the start, C x = ``at`` (None: y = 0).
+
+    A hinted bound counts as active only when the start is at it up to round-off, 1e-3 ``tol``
+    times the row's bound scale (at x0: 1 + its finite |upper| + |lower|; at y = 0: 1 + the
+    hinted |bound|): a looser test would hold rows at their current value instead of at their
+    bound, and LexQP's bands are of the order of 1e-9, far above round-off.
+    """
+    candidates: list[tuple[int, int]] = [(int(i), 0) for i in np.flatnonzero(lower == upper)]
+    if not working_set:
+        return candidates
+    m = lower.size
+    seen = {i for i, _ in candidates}
+    lo_l, up_l = lower.tolist(), upper.tolist()
+    if at is not None:
+        at_l = at.tolist()
+        fin_u, fin_l = np.isfinite(upper), np.isfinite(lower)
+        act_tol = (1e-3 * tol * (1.0 + np.abs(np.where(fin_u, upper, 0.0))
+                                 + np.abs(np.where(fin_l, lower, 0.0)))).tolist()
+    for i, side in working_set:
+        if side and i < m and i not in seen:
+            bound = up_l[i] if side > 0 else lo_l[i]
+            if (abs(at_l[i] - bound) <= act_tol[i] if at is not None
+                    else abs(bound) <= 1e-3 * tol * (1.0 + abs(bound))):
+                candidates.append((i, side))
+                seen.add(i)
+    return candidates
 
 
 def _initial_rows(
@@ -303,18 +318,7 @@ def solve_rank_one(
     cnorm2 = float(c @ c)
     if res == 0.0 or cnorm2 == 0.0:
         return ActiveSetResult(y, [], 0, True)
-    is_eq = lower == upper
-    candidates: list[tuple[int, int]] = [(int(i), 0) for i in np.flatnonzero(is_eq)]
-    if working_set:
-        # A hinted bound counts as active only when y = 0 is at it up to round-off (see
-        # solve_active_set for why the test is this strict).
-        seen = {i for i, _ in candidates}
-        for i, side in working_set:
-            if side and i < m and i not in seen:
-                bound = upper[i] if side > 0 else lower[i]
-                if abs(bound) <= 1e-3 * tol * (1.0 + abs(bound)):
-                    candidates.append((i, side))
-                    seen.add(i)
+    candidates = _start_candidates(lower, upper, working_set, tol)
     W, q, r = _factor_independent(C, candidates)
     in_W = np.zeros(m, dtype=bool)
     if W:
@@ -440,16 +444,7 @@ def solve_rank_one_chain(
     """
     t, n = cs.shape
     m = C.shape[0]
-    candidates: list[tuple[int, int]] = [(int(i), 0) for i in np.flatnonzero(lower == upper)]
-    if working_set:
-        seen = {i for i, _ in candidates}
-        lo_l, up_l = lower.tolist(), upper.tolist()
-        for i, side in working_set:
-            if side and i < m and i not in seen:
-                bound = up_l[i] if side > 0 else lo_l[i]
-                if abs(bound) <= 1e-3 * tol * (1.0 + abs(bound)):
-                    candidates.append((i, side))
-                    seen.add(i)
+    candidates = _start_candidates(lower, upper, working_set, tol)
     W = _memo(cache, ("chain", tuple(candidates)),
               lambda: _factor_independent(C, candidates)[0])
     G, slack, orig, nu, where_g = _one_sided(C, lower, upper, cache)

@@ -18,12 +18,12 @@ later.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from lexbus.bus_env.checks import require_finite
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers.policy import SB3Policy
 
@@ -87,16 +87,6 @@ def _front(field: Any) -> tuple[float, float, float, bool] | None:
     return best
 
 
-def _check_finite(params: Any, names: Sequence[str], positive: bool) -> None:
-    """ValueError naming the first of the fields ``names`` of ``params`` that is not finite and
-    > 0 (``positive``) or >= 0."""
-    for name in names:
-        value = getattr(params, name)
-        if not (math.isfinite(value) and (value > 0 if positive else value >= 0)):
-            raise ValueError(f"{type(params).__name__}.{name} must be finite and "
-                             f"{'>' if positive else '>='} 0, got {value!r}")
-
-
 @dataclass(frozen=True)
 class IDMParameters:
     """IDM parameters for a city bus (Treiber & Kesting's urban-bus values, rounded).
@@ -118,8 +108,8 @@ class IDMParameters:
     delta: float = 4.0
 
     def __post_init__(self) -> None:
-        _check_finite(self, ("max_accel", "comfort_decel", "time_headway", "delta"), True)
-        _check_finite(self, ("jam_distance", "stop_line_distance"), False)
+        require_finite(self, ("max_accel", "comfort_decel", "time_headway", "delta"))
+        require_finite(self, ("jam_distance", "stop_line_distance"), strict=False)
 
 
 class IDMPolicy(AccelerationTracker):
@@ -196,9 +186,9 @@ class TTCParameters:
     min_gap: float = 2.0
 
     def __post_init__(self) -> None:
-        _check_finite(self, ("cruise_gain", "cruise_accel", "stop_trigger", "warning_ttc",
-                             "warning_decel", "emergency_ttc", "min_gap"), True)
-        _check_finite(self, ("stop_margin",), False)
+        require_finite(self, ("cruise_gain", "cruise_accel", "stop_trigger", "warning_ttc",
+                              "warning_decel", "emergency_ttc", "min_gap"))
+        require_finite(self, ("stop_margin",), strict=False)
         if self.emergency_ttc > self.warning_ttc:
             raise ValueError("TTCParameters.emergency_ttc must be <= warning_ttc")
 

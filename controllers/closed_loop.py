@@ -66,6 +66,13 @@ def _finite(name: str, value: float) -> float:
     return value
 
 
+def plan_state(speed: float, accel: float, desired_speed: float) -> tuple[float, float, float]:
+    """(v_0, a_0, v_des) of a plan request as floats; ValueError naming one that is not
+    finite."""
+    return (_finite("speed", speed), _finite("accel", accel),
+            _finite("desired_speed", desired_speed))
+
+
 #: In closed loop, hard constraints met within this (m, m/s, m/s^2) count as met: float32
 #: observations resolve ~1e-5 m at 100 m, a bus standing at a stop line re-plans from states a
 #: hair past it, and the env counts a contact closer than 1 mm as no crossing (its
@@ -231,6 +238,17 @@ class ClosedLoopMPC(SB3Policy):
         raise NotImplementedError
 
     def plan(self, *args: Any, **kwargs: Any) -> Plan:
+        """A plan from the current state (the subclass's formulation).
+
+        Args (those of every subclass; :func:`plan_state` checks the first three):
+            speed: v_0 (m/s); accel: a_0 (m/s^2); desired_speed: v_des (m/s).
+            obstacle: distance (m) from the bus front to a static obstacle ahead, or None.
+            stop_line: distance (m) to a stop line (red light, bus stop), or None.
+            lead: a lead vehicle, constrained under the worst-case braking assumption.
+            obstacle_is_person: whether the obstacle is a person.
+            first_interval: time to the next grid point (s) in (0, T]; None for the paper's grid.
+            initial_guess: accelerations a_1..a_{K-1} to warm-start from.
+        """
         raise NotImplementedError
 
     # ------------------------------------------------------------------ world

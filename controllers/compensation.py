@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from lexbus.bus_env.checks import require_finite
 from lexbus.bus_env.dynamics import advance, first_zero
 
 #: A plan leaving rest with less acceleration than this (m/s^2) one period later is not lifted
@@ -70,13 +71,8 @@ class ActuatorCompensation:
     offset: float
 
     def __post_init__(self) -> None:
-        for name in ("delay", "offset"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) \
-                    or not math.isfinite(value) or value < 0:
-                raise ValueError(f"compensation {name} must be a finite number >= 0, "
-                                 f"got {value!r}")
-            object.__setattr__(self, name, float(value))
+        require_finite(self, ("delay", "offset"), strict=False, label="compensation {name}",
+                       store=True)
 
 
 def resolve_compensation(spec: Any, env: Any = None) -> ActuatorCompensation | None:

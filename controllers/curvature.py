@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from lexbus.bus_env.checks import require_finite
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers.plan import Plan
 
@@ -76,17 +77,8 @@ class CurveSettings:
     reach_margin: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ("lateral_ratio", "relax_ratio", "advisory_ratio"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(value) or value <= 0.0:
-                raise ValueError(f"CurveSettings.{name} must be a finite number > 0, "
-                                 f"got {value!r}")
-        m = self.reach_margin
-        if isinstance(m, bool) or not isinstance(m, (int, float)) or not math.isfinite(m) \
-                or m < 0.0:
-            raise ValueError(f"CurveSettings.reach_margin must be a finite number >= 0, "
-                             f"got {m!r}")
+        require_finite(self, ("lateral_ratio", "relax_ratio", "advisory_ratio"))
+        require_finite(self, ("reach_margin",), strict=False)
 
 
 def _read_only(a: np.ndarray) -> np.ndarray:

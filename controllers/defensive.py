@@ -36,12 +36,13 @@ from typing import Any
 
 import numpy as np
 
+from lexbus.bus_env.checks import require_choice, require_finite
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers.closed_loop import plan_following_action, world_from_observation
 from lexbus.controllers.compensation import ActuatorPredictor, make_predictor
 from lexbus.controllers.lexqp import Level, LexQP, LexSettings
 from lexbus.controllers.motion import AffineMotion, interval_grid, time_to_grid_point
-from lexbus.controllers.mpc import POLICIES, LeadVehicle, LexMPC, lead_vehicle_bound
+from lexbus.controllers.mpc import POLICIES, LeadVehicle, LexMPC, lead_vehicle_bound, plan_status
 from lexbus.controllers.plan import Plan
 from lexbus.controllers.policy import SB3Policy
 
@@ -145,17 +146,10 @@ class DefensiveConfig:
     gap: float = 2.0
 
     def __post_init__(self) -> None:
-        if self.policy not in POLICIES:
-            raise ValueError(f"DefensiveConfig 'policy' must be one of {POLICIES}, "
-                             f"got {self.policy!r}")
-        for name in ("pass_margin", "stop_margin", "gap", "lead_brake_decel"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(value) or value < 0:
-                raise ValueError(f"DefensiveConfig '{name}' must be a finite number >= 0, "
-                                 f"got {value!r}")
-        if self.lead_brake_decel <= 0:
-            raise ValueError("DefensiveConfig 'lead_brake_decel' must be > 0")
+        label = "DefensiveConfig '{name}'"
+        require_choice(self, "policy", POLICIES, label=label)
+        require_finite(self, ("pass_margin", "stop_margin", "gap"), strict=False, label=label)
+        require_finite(self, ("lead_brake_decel",), label=label)
 
 
 class PessimisticPlanner:
@@ -240,20 +234,12 @@ class PessimisticPlanner:
         data = [np.array([desired_speed - (Vv[k] * v0 + Va[k] * a0)]) for k in range(1, K + 1)]
         guess = initial_guess if initial_guess is not None and len(initial_guess) == n else None
         sol = solver.solve(e, np.concatenate(lo), np.concatenate(hi), data, guess)
-        u = sol.z
-        status = sol.status
-        if status == "infeasible" and float(np.max(sol.hard_violation, initial=0.0)) \
-                <= self.feasibility_tol:
-            status = "optimal"  # violation within the float32 rounding of the observation
-        acc = AffineMotion.evaluate(m.accel, u, v0, a0)
-        pos = AffineMotion.evaluate(m.position, u, v0, a0)
-        return Plan(
-            times=m.times.copy(), accel=acc, speed=AffineMotion.evaluate(m.speed, u, v0, a0),
-            position=pos, mid_speed=AffineMotion.evaluate(m.mid_speed, u, v0, a0),
-            comfort_slack=np.maximum(np.abs(acc[1:-1]) - p.comfort_accel, 0.0),
-            collision_slack=np.maximum(pos[1:] - x_obs, 0.0), obstacle=x_obs.copy(),
-            status=status, solve_time=time.perf_counter() - t0, policy="pessimistic",
-            levels={lv.name: lv.value for lv in sol.levels})
+        # a hard violation within feasibility_tol (the float32 rounding of the observation)
+        # counts as none (plan_status)
+        return Plan.from_trajectory(
+            m.times.copy(), *m.trajectory(sol.z, v0, a0), x_obs.copy(), p.comfort_accel,
+            plan_status(sol, self.feasibility_tol), t0, "pessimistic",
+            {lv.name: lv.value for lv in sol.levels})
 
 
 class DefensiveMPC(SB3Policy):

@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lexbus.bus_env.actuator_log import ActuatorLog, rest_mask
+from lexbus.bus_env.checks import require_finite, require_int
 
 #: Fewest usable samples (moving, after the first ``max_delay``) a fit accepts.
 MIN_SAMPLES = 10
@@ -76,17 +77,8 @@ class IdentificationSettings:
     rest_run: int = 3
 
     def __post_init__(self) -> None:
-        for name in ("max_delay", "block", "refine_tol"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"IdentificationSettings.{name} must be a finite number > 0, "
-                                 f"got {value!r}")
-        for name in ("bootstrap", "seed", "rest_run"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"IdentificationSettings.{name} must be an int >= 0, "
-                                 f"got {value!r}")
+        require_finite(self, ("max_delay", "block", "refine_tol"))
+        require_int(self, ("bootstrap", "seed", "rest_run"))
         if self.rest_run < 1:
             raise ValueError(f"IdentificationSettings.rest_run must be >= 1, "
                              f"got {self.rest_run!r}")

@@ -619,6 +619,21 @@ class LexQP:
                     _vector(f"{lv.name}.target", v, v.size, finite=True)  # raises, naming it
         return self._solve(e, lo_h, hi_h, checked, initial_guess, t0)
 
+    def _hard_vectors(self, e: np.ndarray | None, lo_h: np.ndarray | None,
+                      hi_h: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """e, lo_h, hi_h with None as no rows of E z = e and no bound on the rows of C."""
+        mC = self.C.shape[0]
+        return (np.zeros(0) if e is None else e, np.full(mC, -_INF) if lo_h is None else lo_h,
+                np.full(mC, _INF) if hi_h is None else hi_h)
+
+    def _equality_point(self, e: np.ndarray) -> np.ndarray:
+        """The least-norm z with E z = e (E has rows); ValueError when there is none (the hard
+        equalities are inconsistent, beyond 1e-8 (1 + |e|_max))."""
+        z = self._E_pinv @ e
+        if np.max(np.abs(self.E @ z - e), initial=0.0) > 1e-8 * (1 + np.max(np.abs(e))):
+            raise ValueError("hard equality constraints are inconsistent")
+        return z
+
     def _solve(
         self,
         e: np.ndarray | None,
@@ -629,26 +644,17 @@ class LexQP:
         t0: float,
     ) -> LexSolution:
         """:meth:`solve` after its input checks (vectors of the right shapes)."""
+        e, lo_h, hi_h = self._hard_vectors(e, lo_h, hi_h)
         if self.settings.backend == "daqp":
             return self._solve_daqp(e, lo_h, hi_h, level_data, initial_guess, t0)
         if callable(initial_guess):
             initial_guess = initial_guess()
         st = self.settings
         mC = self.C.shape[0]
-        if e is None:
-            e = np.zeros(0)
-        if lo_h is None:
-            lo_h = np.full(mC, -_INF)
-        if hi_h is None:
-            hi_h = np.full(mC, _INF)
         if np.isnan(e).any() or np.isnan(lo_h).any() or np.isnan(hi_h).any():
             raise ValueError("eq_rhs, ineq_lower and ineq_upper must be free of NaN")
         # Particular point on E z = e, moved towards the initial guess within the free space.
-        z = self._E_pinv @ e if e.size else np.zeros(self.n)
-        if self.E.shape[0] and np.max(np.abs(self.E @ z - e), initial=0.0) > 1e-8 * (
-            1 + np.max(np.abs(e))
-        ):
-            raise ValueError("hard equality constraints are inconsistent")
+        z = self._equality_point(e) if e.size else np.zeros(self.n)
         if initial_guess is not None:
             guess = np.asarray(initial_guess, float)
             if guess.ndim == 2 and guess.shape[0] and guess.shape[1] == self.n:
@@ -818,21 +824,12 @@ class LexQP:
             self._exact = LexQP(self.n, self.E, self.C, self.levels, exact)
         return self._exact
 
-    def _solve_daqp(
-        self,
-        e: np.ndarray | None,
-        lo_h: np.ndarray | None,
-        hi_h: np.ndarray | None,
-        level_data: Sequence[tuple[np.ndarray, np.ndarray] | np.ndarray],
-        initial_guess: np.ndarray | None,
-        t0: float,
-    ) -> LexSolution:
-        """The ``"daqp"`` backend: DAQP's hierarchy, polished and certified; the exact path
-        when the certificate fails (:mod:`lexbus.controllers.certificate`)."""
-        mC = self.C.shape[0]
-        e = np.zeros(0) if e is None else e
-        lo_h = np.full(mC, -_INF) if lo_h is None else lo_h
-        hi_h = np.full(mC, _INF) if hi_h is None else hi_h
+    def _solve_daqp(self, e: np.ndarray, lo_h: np.ndarray, hi_h: np.ndarray,
+                    level_data: Sequence[tuple[np.ndarray, np.ndarray] | np.ndarray],
+                    initial_guess: np.ndarray | None, t0: float) -> LexSolution:
+        """The ``"daqp"`` backend (:meth:`_solve`'s vectors, None replaced): DAQP's hierarchy,
+        polished and certified; the exact path when the certificate fails
+        (:mod:`lexbus.controllers.certificate`)."""
         lows, highs = [e, lo_h], [e, hi_h]
         for level, data in zip(self.levels, level_data, strict=True):
             if level.kind == "inequality":
@@ -844,11 +841,8 @@ class LexQP:
         lower, upper = np.concatenate(lows), np.concatenate(highs)
         if np.isnan(lower).any() or np.isnan(upper).any():
             raise ValueError("eq_rhs, ineq_lower, ineq_upper and level data must be free of NaN")
-        p = self.E.shape[0]
-        if p and not self._E_full_rank and np.max(
-            np.abs(self.E @ (self._E_pinv @ e) - e), initial=0.0
-        ) > 1e-8 * (1 + np.max(np.abs(e))):
-            raise ValueError("hard equality constraints are inconsistent")
+        if self.E.shape[0] and not self._E_full_rank:
+            self._equality_point(e)  # raises if E z = e has no solution
         if initial_guess is not None and not callable(initial_guess):
             guess = np.asarray(initial_guess, float)
             if not (guess.shape == (self.n,) or (guess.ndim == 2 and guess.shape[1] == self.n)) \

@@ -84,6 +84,13 @@ class AffineMotion:
         Q, qv, qa = triple
         return Q @ u + qv * v0 + qa * a0
 
+    def trajectory(self, u: np.ndarray, v0: float, a0: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(accel, speed, position, mid_speed) at (u, v0, a0), in :class:`Plan`'s order
+        (:meth:`lexbus.controllers.plan.Plan.from_trajectory`)."""
+        return tuple(self.evaluate(m, u, v0, a0)  # type: ignore[return-value]
+                     for m in (self.accel, self.speed, self.position, self.mid_speed))
+
 
 def interval_grid(T: float, N: int, first: float | None = None) -> np.ndarray:
     """Interval lengths of a horizon of at least N*T on a grid aligned to absolute time.

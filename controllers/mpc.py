@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from lexbus.bus_env.params import BusParams
-from lexbus.controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
+from lexbus.controllers.closed_loop import ClosedLoopMPC, LeadVehicle, plan_state
 from lexbus.controllers.closed_loop import lead_vehicle_bound as lead_vehicle_bound  # re-exported
 from lexbus.controllers.curvature import CurvePreview
 from lexbus.controllers.lexqp import Level, LexQP, LexSettings, LexSolution
@@ -218,30 +218,13 @@ class _Formulation:
         feasibility_tolerance: float,
     ) -> Plan:
         m = self.motion
-        u = sol.z
-        accel = AffineMotion.evaluate(m.accel, u, v0, a0)
-        speed = AffineMotion.evaluate(m.speed, u, v0, a0)
-        pos = AffineMotion.evaluate(m.position, u, v0, a0)
-        mid = AffineMotion.evaluate(m.mid_speed, u, v0, a0)
-        comfort = np.maximum(np.abs(accel[1:-1]) - self.params.comfort_accel, 0.0)
-        collision = np.maximum(pos[1:] - x_obs, 0.0)
-        return Plan(
-            times=m.times.copy(),
-            accel=accel,
-            speed=speed,
-            position=pos,
-            mid_speed=mid,
-            comfort_slack=comfort,
-            collision_slack=collision,
-            obstacle=x_obs.copy(),
-            status=_plan_status(sol, feasibility_tolerance),
-            solve_time=time.perf_counter() - t0,
-            policy=policy,
-            levels={lv.name: lv.value for lv in sol.levels},
-        )
+        return Plan.from_trajectory(
+            m.times.copy(), *m.trajectory(sol.z, v0, a0), x_obs.copy(),
+            self.params.comfort_accel, plan_status(sol, feasibility_tolerance), t0, policy,
+            {lv.name: lv.value for lv in sol.levels})
 
 
-def _plan_status(sol: LexSolution, tolerance: float) -> str:
+def plan_status(sol: LexSolution, tolerance: float) -> str:
     """The plan's status: ``"infeasible"`` only for hard violations above ``tolerance``."""
     if sol.status == "infeasible" and np.max(sol.hard_violation, initial=0.0) <= tolerance:
         return "optimal"
@@ -351,22 +334,16 @@ class LexMPC(ClosedLoopMPC):
     ) -> Plan:
         """Solve the policy's LexP from the current state.
 
+        The arguments are those of :meth:`lexbus.controllers.closed_loop.ClosedLoopMPC.plan`
+        (``obstacle_is_person``: for ``by_kind``, treat the obstacle as a person), and
+
         Args:
-            speed: v_0 (m/s); accel: a_0 (m/s^2); desired_speed: v_des (m/s).
-            obstacle: distance (m) from the bus front to a static obstacle ahead, or None.
-            stop_line: distance (m) to a stop line (red light, bus stop), or None.
-            lead: a lead vehicle, constrained under the worst-case braking assumption.
-            obstacle_is_person: for ``by_kind``: treat the obstacle as a person.
-            first_interval: time to the next grid point (s) in (0, T]; None for the paper's grid.
-            initial_guess: accelerations a_1..a_{K-1} to warm-start from.
             curvature: a preview of the lane's curvature ahead; its curve speed limits bound
                 the speeds of (5) at every half point and the comfort level's |a_k| <= a_c
                 shrinks where the bus may be on a curve (``controllers.curvature``).
         """
         t0 = time.perf_counter()
-        v0 = _finite("speed", speed)
-        a0 = _finite("accel", accel)
-        vdes = _finite("desired_speed", desired_speed)
+        v0, a0, vdes = plan_state(speed, accel, desired_speed)
         policy = self._plan_policy(obstacle_is_person)
         intervals = interval_grid(self.params.T, self.params.N, first_interval)
         f = self._formulation(policy, intervals)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from bisect import bisect_right
 from dataclasses import dataclass, field
 
@@ -45,6 +46,22 @@ class Plan:
     #: the profile as Python floats, for the scalar queries a closed loop makes every period
     _floats: tuple[list[float], ...] | None = field(
         default=None, init=False, repr=False, compare=False)
+
+    @classmethod
+    def from_trajectory(cls, times: np.ndarray, accel: np.ndarray, speed: np.ndarray,
+                        position: np.ndarray, mid_speed: np.ndarray, obstacle: np.ndarray,
+                        comfort_accel: float, status: str, started: float, policy: str,
+                        levels: dict[str, float]) -> Plan:
+        """The plan of a trajectory (the arrays are kept, not copied) with its slacks
+        s_k = max(0, |a_k| - ``comfort_accel``) and w_k = max(0, x_k - x_obs,k), and
+        ``solve_time`` measured from ``started`` (a ``time.perf_counter()``)."""
+        comfort = np.abs(accel[1:-1])
+        comfort -= comfort_accel
+        np.maximum(comfort, 0.0, out=comfort)
+        collision = position[1:] - obstacle
+        np.maximum(collision, 0.0, out=collision)
+        return cls(times, accel, speed, position, mid_speed, comfort, collision, obstacle, status,
+                   time.perf_counter() - started, policy, levels)
 
     def _as_floats(self) -> tuple[list[float], ...]:
         if self._floats is None:

@@ -107,6 +107,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import wrappers as gym_wrappers
 
+from lexbus.bus_env.checks import require_choice, require_finite
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers.closed_loop import ROUND_OFF_JERK
 from lexbus.controllers.lexqp import Level, LexQP, LexSettings
@@ -156,25 +157,16 @@ class ShieldConfig:
     tolerance: float = 2e-5
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"shield config 'mode' must be one of {MODES}, got {self.mode!r}")
-        if self.safety not in SAFETY_OPTIONS:
-            raise ValueError(f"shield config 'safety' must be one of {SAFETY_OPTIONS}, "
-                             f"got {self.safety!r}")
+        label = "shield config '{name}'"
+        require_choice(self, "mode", MODES, label=label)
+        require_choice(self, "safety", SAFETY_OPTIONS, label=label)
         for name in ("comfort", "stop_lines", "speed_limit"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"shield config '{name}' must be a bool, "
                                  f"got {getattr(self, name)!r}")
-        for name, positive in (("intervention_penalty", False), ("lead_brake_decel", True),
-                               ("gap", False), ("distance_margin", False),
-                               ("accel_margin", False), ("tolerance", True)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"shield config '{name}' must be a number, got {value!r}")
-            if not math.isfinite(value) or value < 0 or (positive and value == 0):
-                raise ValueError(f"shield config '{name}' must be finite and "
-                                 f"{'> 0' if positive else '>= 0'}, got {value!r}")
-            object.__setattr__(self, name, float(value))
+        require_finite(self, ("intervention_penalty", "gap", "distance_margin", "accel_margin"),
+                       strict=False, label=label, store=True)
+        require_finite(self, ("lead_brake_decel", "tolerance"), label=label, store=True)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | None) -> ShieldConfig:

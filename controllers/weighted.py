@@ -30,7 +30,6 @@ certificate cache) live in a least-recently-used cache of at most
 
 from __future__ import annotations
 
-import math
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -38,8 +37,9 @@ from typing import Any
 
 import numpy as np
 
+from lexbus.bus_env.checks import require_choice, require_finite, require_int
 from lexbus.bus_env.params import BusParams
-from lexbus.controllers.closed_loop import ClosedLoopMPC, LeadVehicle, _finite
+from lexbus.controllers.closed_loop import ClosedLoopMPC, LeadVehicle, plan_state
 from lexbus.controllers.daqp_qp import INFEASIBLE, SOLVED, DaqpSolver, ProxsuiteSolver
 from lexbus.controllers.motion import interval_grid
 from lexbus.controllers.plan import Plan
@@ -83,19 +83,9 @@ class WeightedSettings:
     certificate_capacity: int = 256
 
     def __post_init__(self) -> None:
-        if self.backend not in BACKENDS:
-            raise ValueError(f"WeightedSettings.backend must be one of {BACKENDS}, "
-                             f"got {self.backend!r}")
-        for name in ("penalty", "primal_tol", "dual_tol", "feasibility_tol", "eps_abs"):
-            value = getattr(self, name)
-            if (isinstance(value, bool) or not isinstance(value, (int, float))
-                    or not math.isfinite(value) or value <= 0):
-                raise ValueError(
-                    f"WeightedSettings.{name} must be a positive number, got {value!r}")
-        for name in ("max_grids", "iter_limit", "max_iter", "certificate_capacity"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"WeightedSettings.{name} must be an int >= 1, got {value!r}")
+        require_choice(self, "backend", BACKENDS)
+        require_finite(self, ("penalty", "primal_tol", "dual_tol", "feasibility_tol", "eps_abs"))
+        require_int(self, ("max_grids", "iter_limit", "max_iter", "certificate_capacity"), low=1)
 
 
 class _Grid:
@@ -242,21 +232,13 @@ class WeightedMPC(ClosedLoopMPC):
     ) -> Plan:
         """Solve QP (11) from the current state.
 
-        Args:
-            speed: v_0 (m/s); accel: a_0 (m/s^2); desired_speed: v_des (m/s).
-            obstacle: distance (m) from the bus front to a static obstacle ahead, or None.
-            stop_line: distance (m) to a stop line (red light, bus stop), or None.
-            lead: a lead vehicle, constrained under the worst-case braking assumption.
-            obstacle_is_person: ignored ((11) weighs every obstacle alike); accepted so that the
-                shared closed loop can pass it.
-            first_interval: time to the next grid point (s) in (0, T]; None for the paper's grid.
-            initial_guess: accelerations a_1..a_{K-1}; unused (the solver starts from the
-                previous plan's working set), accepted for the API.
+        The arguments are those of :meth:`lexbus.controllers.closed_loop.ClosedLoopMPC.plan`;
+        ``obstacle_is_person`` is ignored ((11) weighs every obstacle alike) and so is
+        ``initial_guess`` (the solver starts from the previous plan's working set): both are
+        accepted for the shared closed loop and the API.
         """
         t0 = time.perf_counter()
-        v0 = _finite("speed", speed)
-        a0 = _finite("accel", accel)
-        vdes = _finite("desired_speed", desired_speed)
+        v0, a0, vdes = plan_state(speed, accel, desired_speed)
         grid = self._grid(first_interval)
         q = grid.qp
         x_obs = self.obstacle_bounds(q.motion.times, obstacle, stop_line, lead)

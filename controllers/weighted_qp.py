@@ -68,7 +68,6 @@ rescaled QP's minimiser but not certified: status ``"inaccurate"``.
 
 from __future__ import annotations
 
-import time
 from collections import OrderedDict
 
 import numpy as np
@@ -292,25 +291,8 @@ class WeightedQP:
         i = self.plan_sl
         accel, speed = allv[i[0] : i[1]], allv[i[1] : i[2]]
         pos, mid = allv[i[2] : i[3]], allv[i[3] : i[4]]
-        comfort = np.abs(accel[1:-1])
-        comfort -= self.params.comfort_accel
-        np.maximum(comfort, 0.0, out=comfort)
-        overlap = pos[1:] - x_obs
-        np.maximum(overlap, 0.0, out=overlap)
-        return Plan(
-            times=self.motion.times.copy(),
-            accel=accel,
-            speed=speed,
-            position=pos,
-            mid_speed=mid,
-            comfort_slack=comfort,
-            collision_slack=overlap,
-            obstacle=x_obs,
-            status=status,
-            solve_time=time.perf_counter() - t0,
-            policy="weighted",
-            levels={},
-        )
+        return Plan.from_trajectory(self.motion.times.copy(), accel, speed, pos, mid, x_obs,
+                                    self.params.comfort_accel, status, t0, "weighted", {})
 
 
 class PenaltyCertificate:

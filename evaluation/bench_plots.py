@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 
 from lexbus.bus_env.fall_cause import CAUSES  # noqa: E402
 from lexbus.bus_env.params import BusParams  # noqa: E402
+from lexbus.evaluation.plotting import save_figure  # noqa: E402
 from lexbus.evaluation.registry import CONTROLLERS  # noqa: E402
 
 #: Distinct colours: tab10's ten, then tab20's ten lighter ones (bars of those get a hatch).
@@ -98,10 +99,7 @@ def draw_metric_bars(rows: list[dict[str, Any]], path: Path) -> Path:
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=min(len(controllers), 7), fontsize=7)
-    fig.tight_layout(rect=(0, 0.06, 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110, rect=(0, 0.06, 1, 1))
 
 
 def draw_comfort_safety(rows: list[dict[str, Any]], path: Path) -> Path:
@@ -125,11 +123,7 @@ def draw_comfort_safety(rows: list[dict[str, Any]], path: Path) -> Path:
     for j, s in enumerate(suites):
         axes[1].scatter([], [], color="gray", marker=markers[j % len(markers)], label=s)
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    fig.suptitle("comfort vs safety (lower left is better)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110, title="comfort vs safety (lower left is better)")
 
 
 def draw_trajectories(trajectories: dict[tuple[str, str], dict[int, dict[str, list[float]]]],
@@ -152,11 +146,8 @@ def draw_trajectories(trajectories: dict[tuple[str, str], dict[int, dict[str, li
     axes[0].legend(fontsize=7, ncol=3)
     for ax in axes:
         ax.grid(alpha=0.3)
-    fig.suptitle(f"suite {suite}: first test episode (dotted ±a_c, dashed ±a_max)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110,
+                       title=f"suite {suite}: first test episode (dotted ±a_c, dashed ±a_max)")
 
 
 def draw_falls_by_cause(rows: list[dict[str, Any]], path: Path) -> Path:
@@ -178,11 +169,8 @@ def draw_falls_by_cause(rows: list[dict[str, Any]], path: Path) -> Path:
         ax.set_ylabel(label, fontsize=8)
         ax.grid(axis="y", alpha=0.3)
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    fig.suptitle("why passengers lose balance (means over the suites)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110,
+                       title="why passengers lose balance (means over the suites)")
 
 
 def draw_all(result: Any, folder: Path) -> list[Path]:

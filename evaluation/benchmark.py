@@ -414,6 +414,15 @@ def _flatten(row: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _write_dicts(path: Path, rows: list[dict[str, Any]]) -> Path:
+    """``rows`` as a CSV file with a header (the first row's keys); returns ``path``."""
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return path
+
+
 def write_results(result: BenchmarkResult, out: Path, command: str,
                   json_path: Path | None = None, plots: bool = True) -> list[Path]:
     """Write JSON, CSVs, the Markdown table, the command line and the figures under ``out``."""
@@ -426,19 +435,10 @@ def write_results(result: BenchmarkResult, out: Path, command: str,
         p.write_text(json.dumps(rows, indent=1) + "\n")
         written.append(p)
     if rows:
-        flat = [_flatten(r) for r in rows]
-        with open(out / "results.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(flat[0]))
-            w.writeheader()
-            w.writerows(flat)
-        written.append(out / "results.csv")
+        written.append(_write_dicts(out / "results.csv", [_flatten(r) for r in rows]))
     if result.episodes:
-        eps = [e.as_dict() for e in result.episodes]
-        with open(out / "episodes.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(eps[0]))
-            w.writeheader()
-            w.writerows(eps)
-        written.append(out / "episodes.csv")
+        written.append(_write_dicts(out / "episodes.csv",
+                                    [e.as_dict() for e in result.episodes]))
     if result.suite_seconds:
         with open(out / "timing.csv", "w", newline="") as fh:
             w = csv.writer(fh)

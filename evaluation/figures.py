@@ -25,6 +25,7 @@ import lexbus  # noqa: F401  (registers BusDecel-v0)
 from lexbus.controllers.mpc import LexMPC
 from lexbus.controllers.plan import Plan
 from lexbus.controllers.weighted import WeightedMPC
+from lexbus.evaluation.plotting import save_figure
 
 
 @dataclass(frozen=True)
@@ -115,12 +116,8 @@ def plot_figure(fig: PaperFigure, plan: Plan, run: dict[str, np.ndarray] | None,
     axes[2].set_xlim(0, 12)
     axes[0].legend(loc="lower right", fontsize=8)
     axes[2].legend(loc="lower right", fontsize=8)
-    f.suptitle(f"Fig. {fig.number}: {fig.title}", fontsize=10)
-    f.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    f.savefig(path, dpi=120)
-    plt.close(f)
-    return path
+    return save_figure(f, path, dpi=120, title=f"Fig. {fig.number}: {fig.title}",
+                       make_folder=True)
 
 
 def paper_figures(out: Path, closed: bool = True,

@@ -25,6 +25,7 @@ from lexbus.bus_env.scenario import (
     PAPER_NOMINAL_SPEED,
 )
 from lexbus.controllers.defensive import REGIONS, DefensiveMPC, step_in_region, stopping_distance_at
+from lexbus.evaluation.plotting import save_figure
 
 
 def fig9_run(params: BusParams | None = None) -> dict[str, np.ndarray]:
@@ -90,11 +91,7 @@ def plot_fig8(path: Path, speed: float = PAPER_NOMINAL_SPEED,
     ax.set_ylabel("distance (m)")
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title(f"Fig. 8: step-in regions at {speed:.2f} m/s", fontsize=10)
-    f.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    f.savefig(path, dpi=120)
-    plt.close(f)
-    return path
+    return save_figure(f, path, dpi=120, make_folder=True)
 
 
 def plot_fig9(path: Path, run: dict[str, np.ndarray] | None = None,
@@ -128,13 +125,9 @@ def plot_fig9(path: Path, run: dict[str, np.ndarray] | None = None,
     axes[2].legend(loc="lower right", fontsize=7)
     axes[2].set_xlabel("Time (s)")
     axes[2].set_xlim(0, 12)
-    f.suptitle("Fig. 9: defensive driving past two pedestrians (DefensiveMPC, closed loop)",
-               fontsize=10)
-    f.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    f.savefig(path, dpi=120)
-    plt.close(f)
-    return path
+    return save_figure(
+        f, path, dpi=120, make_folder=True,
+        title="Fig. 9: defensive driving past two pedestrians (DefensiveMPC, closed loop)")
 
 
 def defensive_figures(out: Path) -> list[Path]:

@@ -45,6 +45,7 @@ from lexbus.bus_env.actuator_log import (
 from lexbus.bus_env.scenario import SCENARIO_NAMES
 from lexbus.controllers.identification import ActuatorEstimate, IdentificationSettings, identify
 from lexbus.controllers.mpc import POLICIES, LexMPC
+from lexbus.evaluation.plotting import save_figure
 
 
 def simulate_log(scenario: str = "paper-fig3", policy: str = "strict",
@@ -103,11 +104,7 @@ def plot_fig7(logs: Sequence[ActuatorLog], estimate: ActuatorEstimate, path: str
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="best")
     axes[-1, 0].set_xlabel("Time (s)")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def _fmt_pm(value: float, std: float, ci: tuple[float, float], unit: str, digits: int) -> str:

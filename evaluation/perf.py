@@ -156,24 +156,27 @@ def run_traffic(args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
+def _steps_timing(p: argparse.ArgumentParser, steps: int, repeats: int, func: Any,
+                  what: str = "steps") -> None:
+    """A steps/s command's options: --steps (``what`` per timing), --repeats (best kept),
+    --seed, --json; it runs ``func``."""
+    p.add_argument("--steps", type=int, default=steps, help=f"{what} per timing (default {steps})")
+    p.add_argument("--repeats", type=int, default=repeats,
+                   help=f"timings, best kept (default {repeats})")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=func)
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, Any]:
     parser = argparse.ArgumentParser(prog="python -m lexbus.evaluation.perf",
                                      description="Performance benchmarks of lexbus.")
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("env", help="env steps/s against MountainCarContinuous-v0",
-                       description=run_env.__doc__ or __doc__)
-    p.add_argument("--steps", type=int, default=50_000, help="steps per timing (default 50000)")
-    p.add_argument("--repeats", type=int, default=3, help="timings, best kept (default 3)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=run_env)
-    q = sub.add_parser("shield", help="shielded env steps/s with a random policy",
-                       description=shielded_steps_per_second.__doc__)
-    q.add_argument("--steps", type=int, default=5_000, help="steps per timing (default 5000)")
-    q.add_argument("--repeats", type=int, default=3, help="timings, best kept (default 3)")
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--json", action="store_true", help="print one JSON object")
-    q.set_defaults(func=run_shield)
+    _steps_timing(sub.add_parser("env", help="env steps/s against MountainCarContinuous-v0",
+                                 description=run_env.__doc__ or __doc__), 50_000, 3, run_env)
+    _steps_timing(sub.add_parser("shield", help="shielded env steps/s with a random policy",
+                                 description=shielded_steps_per_second.__doc__), 5_000, 3,
+                  run_shield)
     r = sub.add_parser("mpc", help="time per plan() of LexMPC (10), (8) and QP (11) vs cvxpy",
                        description=run_mpc.__doc__)
     r.add_argument("--states", type=int, default=1000,
@@ -188,14 +191,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
     r.set_defaults(func=run_mpc)
     tr = sub.add_parser("traffic", help="BusTraffic-v0 steps/s against highway-fast-v0",
                         description=run_traffic.__doc__)
-    tr.add_argument("--steps", type=int, default=5_000,
-                    help="BusTraffic-v0 steps per timing (default 5000)")
+    _steps_timing(tr, 5_000, 2, run_traffic, what="BusTraffic-v0 steps")
     tr.add_argument("--highway-steps", type=int, default=200,
                     help="highway-fast-v0 steps per timing (default 200; it is slow)")
-    tr.add_argument("--repeats", type=int, default=2, help="timings, best kept (default 2)")
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--json", action="store_true", help="print one JSON object")
-    tr.set_defaults(func=run_traffic)
     return parser, sub
 
 

@@ -271,24 +271,16 @@ def run_weighted_vs_daqp(n_states: int = 3000, seed: int = 0,
     ours, floor, statuses = [], [], []
     worst = 0.0
     clock = time.perf_counter
+    calls = ((mpc.plan, ours), (bare.plan, floor))
+    out: list[Any] = [None, None]
     for i, s in enumerate(states):
         args = (s.speed, s.accel, s.desired_speed, s.obstacle)
-        if i % 2:
+        for j in ((1, 0) if i % 2 else (0, 1)):  # which goes first alternates
+            fn, sink = calls[j]
             t0 = clock()
-            a = bare.plan(*args)
-            t1 = clock()
-            plan = mpc.plan(*args)
-            t2 = clock()
-            ours.append(t2 - t1)
-            floor.append(t1 - t0)
-        else:
-            t0 = clock()
-            plan = mpc.plan(*args)
-            t1 = clock()
-            a = bare.plan(*args)
-            t2 = clock()
-            ours.append(t1 - t0)
-            floor.append(t2 - t1)
+            out[j] = fn(*args)
+            sink.append(clock() - t0)
+        plan, a = out
         statuses.append(plan.status)
         if plan.status != "infeasible":
             worst = max(worst, float(np.max(np.abs(a - plan.accel[1:-1]))))

@@ -48,8 +48,10 @@ from pathlib import Path
 import numpy as np
 
 from lexbus.argtypes import finite_float, positive_float, positive_int, seed, writable_dir
+from lexbus.bus_env.checks import require_finite
 from lexbus.bus_env.params import BusParams
 from lexbus.bus_env.passengers import PassengerConfig, PassengerPopulation
+from lexbus.evaluation.plotting import save_figure
 
 #: Segments of a braking profile: (duration s, accel at its start m/s², jerk m/s³).
 Segments = list[tuple[float, float, float]]
@@ -89,14 +91,8 @@ class StudySettings:
     sensitivity_distance: float = 30.0
 
     def __post_init__(self) -> None:
-        for name in ("speed", "ramp_jerk", "sensitivity_distance"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"StudySettings.{name} must be a finite number > 0, got {value}")
-        for name in ("settle", "after"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"StudySettings.{name} must be finite and >= 0, got {value}")
+        require_finite(self, ("speed", "ramp_jerk", "sensitivity_distance"))
+        require_finite(self, ("settle", "after"), strict=False)
         if not self.distances or any(not (math.isfinite(d) and d > 0) for d in self.distances):
             raise ValueError(f"StudySettings.distances must be positive, got {self.distances}")
         if self.populations < 2 or self.count < 1:
@@ -373,12 +369,8 @@ def draw(result: dict[str, list[Case]], path: Path) -> Path:
     axes[2].set_ylabel(f"falls at d = {sens[0].distance:g} m" if sens else "falls")
     axes[2].set_ylim(bottom=0)
     axes[2].grid(axis="y", alpha=0.3)
-    fig.suptitle("Emergency braking from 11.11 m/s: the passenger model's answer "
-                 "(not an experiment's)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110, title="Emergency braking from 11.11 m/s: the "
+                       "passenger model's answer (not an experiment's)")
 
 
 def to_json(result: dict[str, list[Case]], settings: StudySettings) -> dict[str, object]:

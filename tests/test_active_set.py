@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from random_cases import bounds_around
 
-from lexbus.controllers.active_set import solve_active_set
+from lexbus.controllers.active_set import ActiveSetResult, solve_active_set
 
 INF = np.inf
 SEEDS = st.integers(min_value=0, max_value=2**32 - 1)
@@ -237,13 +238,7 @@ def random_qp(seed: int, singular: bool) -> tuple[np.ndarray, ...]:
     if m >= 2 and rng.random() < 0.3:
         C[1] = C[0] * rng.choice([1.0, 2.0, -1.0])  # duplicated / dependent row
     x0 = rng.normal(size=n)
-    cx0 = C @ x0
-    lower = cx0 - rng.exponential(1.0, size=m)
-    upper = cx0 + rng.exponential(1.0, size=m)
-    lower[rng.random(m) < 0.2] = -INF
-    upper[rng.random(m) < 0.2] = INF
-    eq = rng.random(m) < 0.1
-    lower[eq] = upper[eq] = cx0[eq]
+    lower, upper = bounds_around(rng, C @ x0, 0.2)
     return H, g, C, lower, upper, x0
 
 
@@ -279,7 +274,21 @@ def clarabel_qp(H, g, C, lower, upper) -> tuple[np.ndarray, float]:
 @RANDOM
 @given(seed=SEEDS)
 def test_random_strictly_convex_qp_matches_clarabel(seed: int) -> None:
-    H, g, C, lower, upper, x0 = random_qp(seed, singular=False)
+    res, x_ref = _random_qp_against_clarabel(seed, singular=False)
+    np.testing.assert_allclose(res.x, x_ref, atol=1e-5)  # unique minimiser
+
+
+@RANDOM
+@given(seed=SEEDS)
+def test_random_singular_least_squares_qp_matches_clarabel(seed: int) -> None:
+    _random_qp_against_clarabel(seed, singular=True)
+
+
+def _random_qp_against_clarabel(seed: int,
+                                singular: bool) -> tuple[ActiveSetResult, np.ndarray]:
+    """The solve of :func:`random_qp` converges, is feasible and has Clarabel's optimal value;
+    (the result, Clarabel's minimiser)."""
+    H, g, C, lower, upper, x0 = random_qp(seed, singular=singular)
     res = solve_active_set(H, g, C, lower, upper, x0, max_iter=200)
     assert res.converged
     assert max_violation(C, lower, upper, res.x) <= 1e-9
@@ -287,20 +296,7 @@ def test_random_strictly_convex_qp_matches_clarabel(seed: int) -> None:
     f = objective(H, g, res.x)
     assert f <= f_ref + 1e-7 * (1.0 + abs(f_ref))
     assert f == pytest.approx(f_ref, rel=1e-7, abs=1e-7)
-    np.testing.assert_allclose(res.x, x_ref, atol=1e-5)  # unique minimiser
-
-
-@RANDOM
-@given(seed=SEEDS)
-def test_random_singular_least_squares_qp_matches_clarabel(seed: int) -> None:
-    H, g, C, lower, upper, x0 = random_qp(seed, singular=True)
-    res = solve_active_set(H, g, C, lower, upper, x0, max_iter=200)
-    assert res.converged
-    assert max_violation(C, lower, upper, res.x) <= 1e-9
-    _, f_ref = clarabel_qp(H, g, C, lower, upper)
-    f = objective(H, g, res.x)
-    assert f <= f_ref + 1e-7 * (1.0 + abs(f_ref))
-    assert f == pytest.approx(f_ref, rel=1e-7, abs=1e-7)
+    return res, x_ref
 
 
 @RANDOM

@@ -12,6 +12,7 @@ from lexbus.controllers.certificate import CertificateSettings, bound_scale, cer
 from lexbus.controllers.lexqp import LexSettings
 from lexbus.controllers.motion import interval_grid
 from lexbus.controllers.mpc import LexMPC
+from lexbus.evaluation.check_daqp import lex_worse
 
 POLICIES = ("comfort", "at_all_cost", "strict")
 
@@ -141,16 +142,6 @@ def test_certificate_finds_every_plain_certificate(policy: str) -> None:
     assert checked >= 30
 
 
-def _lex_worse(a: list[float], b: list[float], tol: float = 1e-6) -> bool:
-    for x, y in zip(a, b, strict=True):
-        t = tol * (1.0 + abs(y))
-        if x > y + t:
-            return True
-        if x < y - t:
-            return False
-    return False
-
-
 @pytest.mark.parametrize("policy", POLICIES)
 def test_certified_points_are_the_exact_optimum_even_from_wrong_candidates(policy: str) -> None:
     """Soundness: candidates that are optimal for another desired speed (feasible, mostly not
@@ -175,5 +166,5 @@ def test_certified_points_are_the_exact_optimum_even_from_wrong_candidates(polic
                 continue
             certified += 1
             skip = 1 if relaxed and solver.C.shape[0] else 0
-            assert not _lex_worse(cert.values[skip:], list(ref.levels.values()))
+            assert not lex_worse(cert.values[skip:], list(ref.levels.values()))
     assert rejected > 10  # the wrong candidates are caught

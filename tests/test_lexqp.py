@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, note, reject, settings
 from hypothesis import strategies as st
+from random_cases import bounds_around
 
 from lexbus.controllers.lexqp import Level, LexQP, LexSettings, LexSolution
 
@@ -553,14 +554,7 @@ def random_hierarchy(seed: int, unique: bool):
     problem = {"eq_matrix": E, "ineq_matrix": C}
     solve = {"eq_rhs": E @ z0 if p else None}
     if mC:
-        c0 = C @ z0
-        lo = c0 - rng.exponential(1.0, size=mC)
-        hi = c0 + rng.exponential(1.0, size=mC)
-        lo[rng.random(mC) < 0.25] = -INF
-        hi[rng.random(mC) < 0.25] = INF
-        tight = rng.random(mC) < 0.1
-        lo[tight] = hi[tight] = c0[tight]
-        solve["ineq_lower"], solve["ineq_upper"] = lo, hi
+        solve["ineq_lower"], solve["ineq_upper"] = bounds_around(rng, C @ z0, 0.25)
     levels, data = [], []
     for i in range(int(rng.integers(1, 5))):
         m = int(rng.integers(1, 4))
@@ -690,22 +684,25 @@ RANDOM = settings(max_examples=30, deadline=None, suppress_health_check=[HealthC
 @RANDOM
 @given(seed=SEEDS)
 def test_random_hierarchy_matches_brute_force_reference(seed: int) -> None:
-    n, problem, solve, levels, data = random_hierarchy(seed, unique=False)
-    ref_values, _ = reference_or_reject(n, problem, solve, levels, data)
-    sol = solve_lex(n, problem, solve, levels, data)
-    values = np.array([lv.value for lv in sol.levels])
-    np.testing.assert_allclose(values, ref_values, rtol=1e-6, atol=1e-6)
+    _random_hierarchy_against_reference(seed, unique=False)
 
 
 @RANDOM
 @given(seed=SEEDS)
 def test_random_hierarchy_with_unique_optimum_matches_reference_point(seed: int) -> None:
-    n, problem, solve, levels, data = random_hierarchy(seed, unique=True)
+    sol, ref_z = _random_hierarchy_against_reference(seed, unique=True)
+    np.testing.assert_allclose(sol.z, ref_z, atol=1e-5)
+
+
+def _random_hierarchy_against_reference(seed: int, unique: bool):
+    """The level values of :func:`random_hierarchy`'s solve are the brute-force reference's;
+    (the solution, the reference point)."""
+    n, problem, solve, levels, data = random_hierarchy(seed, unique=unique)
     ref_values, ref_z = reference_or_reject(n, problem, solve, levels, data)
     sol = solve_lex(n, problem, solve, levels, data)
     values = np.array([lv.value for lv in sol.levels])
     np.testing.assert_allclose(values, ref_values, rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(sol.z, ref_z, atol=1e-5)
+    return sol, ref_z
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])

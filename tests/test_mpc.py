@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers.motion import AffineMotion, interval_grid
 from lexbus.controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
+from lexbus.evaluation.check_daqp import lex_worse
 
 P = BusParams()
 #: Reference plans of Figs. 2-6 solved independently of this project (copied from
@@ -199,16 +200,6 @@ def test_interval_grid_keeps_horizon_on_the_absolute_grid() -> None:
 
 
 # ------------------------------------------------------------------ DAQP backend vs exact path
-def _lex_worse(a: list[float], b: list[float], tol: float = 1e-6) -> bool:
-    for x, y in zip(a, b, strict=True):
-        t = tol * (1.0 + abs(y))
-        if x > y + t:
-            return True
-        if x < y - t:
-            return False
-    return False
-
-
 @pytest.fixture(scope="module")
 def exact_planners() -> dict[str, LexMPC]:
     from lexbus.controllers.lexqp import LexSettings
@@ -238,7 +229,7 @@ def test_daqp_plan_never_lexicographically_worse_than_exact(
     fast = daqp_planners[policy].plan(v0, a0, 11.11, obstacle, first_interval=first)
     exact = exact_planners[policy].plan(v0, a0, 11.11, obstacle, first_interval=first)
     assert fast.status == exact.status
-    assert not _lex_worse(list(fast.levels.values()), list(exact.levels.values()))
+    assert not lex_worse(list(fast.levels.values()), list(exact.levels.values()))
     assert np.max(np.abs(fast.accel - exact.accel)) <= 1e-4
 
 

@@ -149,6 +149,15 @@ def random_chain(seed: int):
     return n, C, lower, upper, cs, rs
 
 
+def solved_random_chain(seed: int):
+    """:func:`random_chain` and its chain solve (flags by :func:`chain_flags`, 300 iterations):
+    n, C, lower, upper, cs, rs, result."""
+    n, C, lower, upper, cs, rs = random_chain(seed)
+    free, pins = chain_flags(cs)
+    res = solve_rank_one_chain(cs, rs, C, lower, upper, free, pins, max_iter=300)
+    return n, C, lower, upper, cs, rs, res
+
+
 def chain_flags(cs: np.ndarray) -> tuple[list[bool], list[bool]]:
     """free (freedom left on entry) and pins (row independent of those above), by rank."""
     t, n = cs.shape
@@ -182,9 +191,7 @@ def assert_clipped_targets(cs, rs, C, lower, upper, y) -> None:
 @RANDOM
 @given(seed=SEEDS)
 def test_chain_task_values_are_the_clipped_targets(seed: int) -> None:
-    n, C, lower, upper, cs, rs = random_chain(seed)
-    free, pins = chain_flags(cs)
-    res = solve_rank_one_chain(cs, rs, C, lower, upper, free, pins, max_iter=300)
+    n, C, lower, upper, cs, rs, res = solved_random_chain(seed)
     assert res.converged
     assert_clipped_targets(cs, rs, C, lower, upper, res.y)
 
@@ -193,9 +200,7 @@ def test_chain_task_values_are_the_clipped_targets(seed: int) -> None:
 @given(seed=SEEDS)
 def test_chain_equals_tasks_one_by_one(seed: int) -> None:
     # The same run solved task by task with solve_rank_one in the tasks' null spaces.
-    n, C, lower, upper, cs, rs = random_chain(seed)
-    free, pins = chain_flags(cs)
-    res = solve_rank_one_chain(cs, rs, C, lower, upper, free, pins, max_iter=300)
+    n, C, lower, upper, cs, rs, res = solved_random_chain(seed)
     y = np.zeros(n)
     for j in range(cs.shape[0]):
         if j:

@@ -127,15 +127,20 @@ def _cubed_rescale(env: gym.Env) -> gym.Env:
     return w
 
 
-#: wrappers inside the shield that only change the observation (or nothing the shield reads):
-#: the shield drives exactly as the plain one
-OBSERVATION_INSIDE: dict[str, Callable[[gym.Env], gym.Env]] = {
+#: observation wrappers tried both inside and outside the shield
+_OBSERVATION: dict[str, Callable[[gym.Env], gym.Env]] = {
     "NormalizeObservation": W.NormalizeObservation,
     "FlattenObservation": W.FlattenObservation,
     "FrameStackObservation": lambda e: W.FrameStackObservation(e, 3),
     "TimeLimit": lambda e: W.TimeLimit(e, 1000),
     "RecordEpisodeStatistics": W.RecordEpisodeStatistics,
     "BusFeatures": BusFeatures,
+}
+
+#: wrappers inside the shield that only change the observation (or nothing the shield reads):
+#: the shield drives exactly as the plain one
+OBSERVATION_INSIDE: dict[str, Callable[[gym.Env], gym.Env]] = {
+    **_OBSERVATION,
     "TimeAwareObservation": lambda e: W.TimeAwareObservation(W.TimeLimit(e, 1000)),
     "NormalizeReward": W.NormalizeReward,
     "gym.Wrapper": gym.Wrapper,
@@ -163,12 +168,7 @@ ACTION_INSIDE: dict[str, Callable[[gym.Env], gym.Env]] = {
 OUTSIDE: dict[str, Callable[[gym.Env], gym.Env]] = {
     "RescaleAction": lambda e: W.RescaleAction(e, F32(-3), F32(3)),
     "ClipAction": W.ClipAction,
-    "NormalizeObservation": W.NormalizeObservation,
-    "FlattenObservation": W.FlattenObservation,
-    "FrameStackObservation": lambda e: W.FrameStackObservation(e, 3),
-    "TimeLimit": lambda e: W.TimeLimit(e, 1000),
-    "RecordEpisodeStatistics": W.RecordEpisodeStatistics,
-    "BusFeatures": BusFeatures,
+    **_OBSERVATION,
     "StickyAction": lambda e: W.StickyAction(e, 0.5),  # refused inside, fine outside
 }
 
@@ -365,6 +365,15 @@ def _shielded_wrapped() -> gym.Env:
     return MPCShield(W.RescaleAction(BusFeatures(base_env()), F32(-3), F32(3)))
 
 
+def _stepped_shielded(wrap: str) -> gym.Env:
+    """A shielded env (``"plain"`` or ``"wrapped"``) five full-throttle steps into paper-fig4."""
+    env = _shielded() if wrap == "plain" else _shielded_wrapped()
+    env.reset(seed=0, options=FIG4)
+    for _ in range(5):
+        env.step(full_throttle(env.action_space))
+    return env
+
+
 def _vector_steps(step: Callable[[np.ndarray], list[dict[str, Any]]], n: int,
                   action: np.ndarray) -> list[list[dict[str, Any]]]:
     per_env: list[list[dict[str, Any]]] = [[] for _ in range(n)]
@@ -504,10 +513,7 @@ def _same_continuation(a: gym.Env, b: gym.Env, steps: int = 30) -> None:
 
 @pytest.mark.parametrize("wrap", ["plain", "wrapped"])
 def test_deepcopy_of_a_shielded_env(wrap: str) -> None:
-    env = _shielded() if wrap == "plain" else _shielded_wrapped()
-    env.reset(seed=0, options=FIG4)
-    for _ in range(5):
-        env.step(full_throttle(env.action_space))
+    env = _stepped_shielded(wrap)
     twin = copy.deepcopy(env)
     assert twin.unwrapped is not env.unwrapped
     shield = find_shield(twin)
@@ -552,15 +558,7 @@ def test_everything_but_the_base_env_pickles(wrap: str) -> None:
 
 @pytest.mark.parametrize("wrap", ["plain", "wrapped"])
 def test_pickle_of_a_shielded_env(wrap: str) -> None:
-    try:
-        pickle.dumps(base_env())
-    except Exception as err:  # noqa: BLE001  (whatever the base env's pickling raises)
-        pytest.xfail(f"the base env is not picklable yet ({type(err).__name__}: {err}); the "
-                     f"env owner is making it so")
-    env = _shielded() if wrap == "plain" else _shielded_wrapped()
-    env.reset(seed=0, options=FIG4)
-    for _ in range(5):
-        env.step(full_throttle(env.action_space))
+    env = _stepped_shielded(wrap)
     try:
         twin = pickle.loads(pickle.dumps(env))
     except Exception as err:  # noqa: BLE001

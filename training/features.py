@@ -30,6 +30,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from lexbus.bus_env.checks import require_finite
 from lexbus.bus_env.observation import OBSERVATION_FIELDS
 
 #: (field, scale): feature = obs[field] / scale.
@@ -70,14 +71,9 @@ class FeatureConfig:
     fields: tuple[str, ...] = OBSERVATION_FIELDS
 
     def __post_init__(self) -> None:
-        for name in ("sensor_range", "max_speed", "safety_accel", "comfort_accel", "max_jerk",
-                     "T", "lead_brake_decel"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"feature config '{name}' must be a finite number > 0, "
-                                 f"got {value!r}")
-            object.__setattr__(self, name, float(value))
+        require_finite(self, ("sensor_range", "max_speed", "safety_accel", "comfort_accel",
+                              "max_jerk", "T", "lead_brake_decel"),
+                       label="feature config '{name}'", store=True)
         object.__setattr__(self, "fields", tuple(self.fields))
         missing = [f for f, _ in _SCALED if f not in self.fields] + \
             [f for f in ("time",) if f not in self.fields]

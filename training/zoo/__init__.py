@@ -52,6 +52,7 @@ for runs you made or trust.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -132,5 +133,20 @@ def load_hyperparams(algo: str) -> dict[str, Any]:
     return copy.deepcopy(data)
 
 
+def hyperparams_getattr(module: str) -> Callable[[str], Any]:
+    """The module ``__getattr__`` of ``lexbus.training.zoo.ALGO`` (``module``, its
+    ``__name__``), for rl-zoo3's ``-conf lexbus.training.zoo.ALGO``: its ``hyperparams`` are
+    :func:`load_hyperparams` of ALGO, a fresh dict at every access (rl-zoo3 deletes the keys
+    it consumes)."""
+    algo = module.rpartition(".")[2]
+
+    def __getattr__(name: str) -> Any:
+        if name == "hyperparams":
+            return load_hyperparams(algo)
+        raise AttributeError(f"module {module!r} has no attribute {name!r}")
+
+    return __getattr__
+
+
 __all__ = ("ALGOS", "ENV_IDS", "SHIELDED_ENV_ID", "BusStatsCallback", "ZooTrainSeeds",
-           "config_path", "load_hyperparams", "make_shielded_env")
+           "config_path", "hyperparams_getattr", "load_hyperparams", "make_shielded_env")
