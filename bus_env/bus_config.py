@@ -22,13 +22,13 @@ TIME_LIMIT = Real(0.0, 86400.0, "s", open_low=True)
 
 #: The shared numeric keys and their ranges (SI units).
 BUS_KEYS: dict[str, Spec] = {
-    "dt": Real(0.0, 1.0, "s", open_low=True),
-    "max_jerk": Real(0.0, 100.0, "m/s^3", open_low=True),
-    "desired_speed": Real(0.0, 50.0, "m/s", open_low=True),
+    "dt": Real(1e-3, 1.0, "s"),
+    "max_jerk": Real(0.01, 100.0, "m/s^3"),
+    "desired_speed": Real(0.1, 50.0, "m/s"),
     "initial_speed_ratio": Pair(Real(0.0, 2.0)),
-    "sensor_range": Real(0.0, 1000.0, "m", open_low=True),
+    "sensor_range": Real(1.0, 1000.0, "m"),
     "time_limit": TIME_LIMIT,
-    "stop_tolerance": Real(0.0, 10.0, "m", open_low=True),
+    "stop_tolerance": Real(1e-3, 10.0, "m"),
     "contact_tolerance": Real(0.0, 1.0, "m"),
 }
 

@@ -66,18 +66,25 @@ class Real(NamedTuple):
         return text
 
     def check(self, name: str, value: Any) -> float:
+        return self.check_as(_key(name), value)
+
+    def check_as(self, label: str, value: Any) -> float:
+        """:meth:`check` with the value named ``label`` in the message (e.g. a dataclass's
+        ``"BusParams.mass"``)."""
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, _NUMBER_TYPES):
-            raise ValueError(f"{_key(name)} must be a number in {self.describe()}, "
-                             f"got {value!r}")
-        v = float(value)
+            raise ValueError(f"{label} must be a number in {self.describe()}, got {value!r}")
+        try:
+            v = float(value)
+        except OverflowError:  # an int beyond the floats (10**400)
+            raise ValueError(f"{label} must be in {self.describe()}, got {value!r}") from None
         if v == INF and self.inf_ok:
             return v
         if not math.isfinite(v):
-            raise ValueError(f"{_key(name)} must be finite, in {self.describe()}, got {value!r}")
+            raise ValueError(f"{label} must be finite, in {self.describe()}, got {value!r}")
         if v < self.lo or v > self.hi or (self.open_low and v == self.lo):
-            raise ValueError(f"{_key(name)} must be in {self.describe()}, got {value!r}")
+            raise ValueError(f"{label} must be in {self.describe()}, got {value!r}")
         if self.whole and v != int(v):
-            raise ValueError(f"{_key(name)} must be a whole number in {self.describe()}, "
+            raise ValueError(f"{label} must be a whole number in {self.describe()}, "
                              f"got {value!r}")
         return v
 
@@ -191,6 +198,20 @@ def lookup(cfg: Mapping[str, Any], key: str) -> Any:
 def check_table(cfg: Mapping[str, Any], table: Mapping[str, Spec]) -> dict[str, Any]:
     """Check every key of ``table`` in ``cfg``; return ``{key: checked value}``."""
     return {key: spec.check(key, lookup(cfg, key)) for key, spec in table.items()}
+
+
+def check_ranges(obj: Any, ranges: Mapping[str, Real]) -> None:
+    """Check the fields of a dataclass instance ``obj`` named in ``ranges`` (a number, or a
+    ``(low, high)`` pair whose ends are both checked): a ``ValueError`` naming
+    ``<class>.<field>`` and its range."""
+    cls = type(obj).__name__
+    for name, spec in ranges.items():
+        value = getattr(obj, name)
+        if isinstance(value, (tuple, list)):
+            for i, v in enumerate(value):
+                spec.check_as(f"{cls}.{name}[{i}]", v)
+        else:
+            spec.check_as(f"{cls}.{name}", value)
 
 
 # ---------------------------------------------------------------------------- dataclasses

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from lexbus.bus_env.config import Real, check_ranges
 from lexbus.bus_env.params import BusParams
 
 Segment = tuple[float, float, float]
@@ -98,6 +99,17 @@ class PhysicalLimits:
 
     def __post_init__(self) -> None:
         _check_fields(self)
+        check_ranges(self, LIMIT_RANGES)
+
+
+#: Physically meaningful ranges of the :class:`PhysicalLimits` fields.
+LIMIT_RANGES: dict[str, Real] = {
+    "max_jerk": Real(0.01, 100.0, "m/s^3"),
+    "max_traction_accel": Real(0.01, 20.0, "m/s^2"),
+    "max_brake_decel": Real(0.01, 20.0, "m/s^2"),
+    "top_speed": Real(0.1, 50.0, "m/s"),
+    "standstill_speed": Real(1e-6, 0.1, "m/s"),
+}
 
 
 @dataclass(frozen=True)
@@ -121,11 +133,20 @@ class ActuatorModel:
 
     def __post_init__(self) -> None:
         _check_fields(self, allow_zero=("delay", "offset", "noise_std"))
+        check_ranges(self, ACTUATOR_RANGES)
 
     @property
     def is_ideal(self) -> bool:
         return self.delay == 0.0 and self.offset == 0.0 and self.noise_std == 0.0
 
+
+#: Physically meaningful ranges of the :class:`ActuatorModel` fields (the paper's bus: 0.2 s,
+#: 0.42 m/s^2).
+ACTUATOR_RANGES: dict[str, Real] = {
+    "delay": Real(0.0, 5.0, "s"),
+    "offset": Real(0.0, 5.0, "m/s^2"),
+    "noise_std": Real(0.0, 5.0, "m/s^2"),
+}
 
 ACTUATOR_PRESETS: tuple[str, ...] = ("ideal", "paper")
 

@@ -8,20 +8,26 @@ See :class:`BusDecelEnv`.
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Mapping
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.error import ResetNeeded
 
 from lexbus.bus_env.bus_config import BUS_OPEN_KEYS, TIME_LIMIT, BusConfigured, bus_defaults
 from lexbus.bus_env.config import Choice, Integer, Real, Spec, check_table, merge
 from lexbus.bus_env.dynamics import LongitudinalDynamics
 from lexbus.bus_env.excess import ACCEL_LIMIT_TOLERANCE, limit_excess
 from lexbus.bus_env.fall_cause import CauseTracker, FallCauseRules
-from lexbus.bus_env.gym_api import check_render_mode, read_action, warn_no_render_mode
+from lexbus.bus_env.gym_api import (
+    EpisodeSpec,
+    check_render_mode,
+    episode_steps,
+    read_action,
+    warn_no_render_mode,
+)
 from lexbus.bus_env.observation import (
     OBSERVATION_FIELDS,
     ObservationPacker,
@@ -33,6 +39,7 @@ from lexbus.bus_env.scenario import (
     PAPER_FIG9_TIME_LIMIT,
     PAPER_NOMINAL_SPEED,
     PAPER_ROUTE_LENGTH,
+    PAPER_TIME_LIMIT,
     SCENARIO_NAMES,
     SPAWN_MODELS,
     ScenarioConfig,
@@ -49,19 +56,19 @@ RENDER_VIEWERS = ("highway-env", "pygame")
 #: BusDecel-v0's own keys besides the shared bus keys (``bus_env.bus_config``) and the spawn
 #: models (checked by their dataclasses), with their ranges (SI units, px).
 DECEL_KEYS: dict[str, Spec] = {
-    "route_length": Real(0.0, 1e5, "m", open_low=True),
+    "route_length": Real(1.0, 1e5, "m"),
     "scenario": Choice(SCENARIO_NAMES, none_ok=True),
     "render.width": Integer(16, 8192, "px"),
     "render.height": Integer(16, 8192, "px"),
     "render.view_behind": Real(0.0, 1e4, "m"),
-    "render.view_ahead": Real(0.0, 1e4, "m", open_low=True),
+    "render.view_ahead": Real(1.0, 1e4, "m"),
     "render.viewer": Choice(RENDER_VIEWERS),
 }
 
 _OPTION_KEYS = ("scenario", "time_limit")
 
 
-class BusDecelEnv(BusConfigured, gym.Env):
+class BusDecelEnv(BusConfigured, EpisodeSpec, gym.Env):
     """
     ## Description
 
@@ -232,8 +239,11 @@ class BusDecelEnv(BusConfigured, gym.Env):
         self._ttc_cap = max(120.0, cycle)
         route_hi = max(sc.route_length, PAPER_ROUTE_LENGTH) + sc.stop_tolerance \
             + lim.top_speed * self.dt + 1.0
+        # the longest episode: the configured time limit or a named scenario's own
+        self.max_time_limit = max(self.time_limit, PAPER_FIG9_TIME_LIMIT, PAPER_TIME_LIMIT)
+        self.max_episode_steps = episode_steps(self.max_time_limit, self.dt)
         low, high = observation_bounds(
-            time_limit=max(self.time_limit, PAPER_FIG9_TIME_LIMIT) + self.dt,
+            time_limit=self.max_time_limit + self.dt,
             top_speed=lim.top_speed,
             accel_low=-lim.max_brake_decel,
             accel_high=lim.max_traction_accel,
@@ -293,10 +303,16 @@ class BusDecelEnv(BusConfigured, gym.Env):
             limit = world.time_limit if world.time_limit is not None else self.time_limit
         if "time_limit" in options:
             limit = TIME_LIMIT.check("time_limit", options["time_limit"])
+            if limit > self.max_time_limit:
+                raise ValueError(
+                    f"options['time_limit'] must be at most {self.max_time_limit:g} s (the "
+                    f"longest episode of this configuration, which bounds the observation "
+                    f"'time' and spec.max_episode_steps), got {limit!r}; configure a longer "
+                    f"config['time_limit']")
         self.scenario = world
         self._v_des = v_des
         self.episode_time_limit = limit
-        self._max_steps = max(1, int(math.ceil(limit / self.dt - 1e-9)))
+        self._max_steps = episode_steps(limit, self.dt)
         self._steps = 0
         self._time = 0.0
         self._last_jerk = 0.0
@@ -315,7 +331,10 @@ class BusDecelEnv(BusConfigured, gym.Env):
         return obs, info
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
-        u, clipped = read_action(action)
+        u, clipped = read_action(action)  # a bad action raises before anything changes
+        world = self.scenario
+        if world is None:
+            raise ResetNeeded("BusDecel-v0: call reset() before step()")
         dyn = self.dynamics
         x0, v0 = dyn.position, dyn.speed
         segments = dyn.step(u * self._jerk_scale)
@@ -327,8 +346,6 @@ class BusDecelEnv(BusConfigured, gym.Env):
         t1 = self._steps * dt
         self._time = t1
         x1 = dyn.position
-        world = self.scenario
-        assert world is not None, "call reset() before step()"
         ev = world.step(t0, dt, x0, v0, segments, x1, dyn.speed, dyn.at_rest, dyn.rest_time)
         (c_peak, c_time, c_area), (s_peak, s_time, s_area) = limit_excess(
             segments, self._comfort, self._safety)
@@ -379,6 +396,23 @@ class BusDecelEnv(BusConfigured, gym.Env):
         if self.render_mode == "human":
             self.render()
         return obs, reward, terminated, truncated, info
+
+    def true_state(self) -> tuple[np.ndarray, float, float, float]:
+        """``(observation, time, speed, accel)`` of the bus as the last ``step`` / ``reset``
+        left it: a fresh copy of the observation it returned and, as float64, its
+        ``info["time"]`` (s), ``info["speed"]`` (m/s) and ``info["accel"]`` (m/s^2), exactly.
+        No side effects; ``ResetNeeded`` before the first ``reset``."""
+        if self.scenario is None:
+            raise ResetNeeded("BusDecel-v0: call reset() before true_state()")
+        dyn = self.dynamics
+        return self._observe(), float(self._time), float(dyn.speed), float(dyn.accel)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # copies (copy.deepcopy) and pickles hold the whole simulation; the renderer (a window
+        # or a surface) is not copied: a copy opens its own when it renders
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state
 
     def _observe(self) -> np.ndarray:
         dyn = self.dynamics

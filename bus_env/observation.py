@@ -139,6 +139,7 @@ class ObservationPacker:
                              f"readings and {extra} once each"
                              + (f" (unknown: {', '.join(missing)})" if missing else ""))
         self.fields: tuple[str, ...] = tuple(fields)
+        self.extra: tuple[str, ...] = extra
         n = len(self.fields)
         buffer = bytearray(4 * n)
         # the readings' fields are identifiers; extra ones need not be (curvature_2.5m)
@@ -155,6 +156,11 @@ class ObservationPacker:
             "_vector": np.frombuffer(buffer, dtype=np.float32)}
         exec(compile(self.source, f"<ObservationPacker of {n} fields>", "exec"), namespace)
         self.pack = namespace["pack"]  # type: ignore[method-assign]  # the generated one
+
+    def __reduce__(self) -> tuple[type[ObservationPacker], tuple[tuple[str, ...], ...]]:
+        # copies and pickles are rebuilt from the field lists: the generated function, its
+        # struct and its buffer view (scratch space, no state) are made anew for each copy
+        return type(self), (self.fields, self.extra)
 
     def pack(self, time: float, speed: float, accel: float, desired_speed: float,
              accel_command: float, jerk: float, position: float, world: WorldReading,

@@ -10,6 +10,30 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
+from lexbus.bus_env.config import Real, check_ranges
+
+#: Physically meaningful ranges of the :class:`BusParams` fields (SI units); ``N`` is an int
+#: in [2, 1000].
+PARAM_RANGES: dict[str, Real] = {
+    "T": Real(0.01, 10.0, "s"),
+    "comfort_accel": Real(0.01, 20.0, "m/s^2"),
+    "safety_accel": Real(0.01, 20.0, "m/s^2"),
+    "max_speed": Real(0.1, 50.0, "m/s"),
+    "nominal_speed": Real(0.1, 50.0, "m/s"),
+    "foot_half_length": Real(0.01, 0.5, "m"),
+    "com_height": Real(0.1, 3.0, "m"),
+    "gravity": Real(1.0, 30.0, "m/s^2"),
+    "alpha": Real(1e-9, 1e12),
+    "beta": Real(1e-9, 1e12),
+    "gamma": Real(1e-9, 1e6),
+    "actuator_delay": Real(0.0, 5.0, "s"),
+    "actuator_offset": Real(0.0, 5.0, "m/s^2"),
+    "length": Real(1.0, 30.0, "m"),
+    "width": Real(0.5, 5.0, "m"),
+    "mass": Real(100.0, 1e6, "kg"),
+}
+_MAX_N = 1000
+
 
 @dataclass(frozen=True)
 class BusParams:
@@ -53,8 +77,10 @@ class BusParams:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name == "N":
-                if not isinstance(value, int) or isinstance(value, bool) or value < 2:
-                    raise ValueError(f"BusParams.N must be an int >= 2, got {value!r}")
+                if not isinstance(value, int) or isinstance(value, bool) or value < 2 \
+                        or value > _MAX_N:
+                    raise ValueError(f"BusParams.N must be an int in [2, {_MAX_N}], "
+                                     f"got {value!r}")
                 continue
             if not isinstance(value, (int, float)) or isinstance(value, bool):
                 raise ValueError(f"BusParams.{f.name} must be a number, got {value!r}")
@@ -64,6 +90,7 @@ class BusParams:
                 raise ValueError(f"BusParams.{f.name} must be > 0, got {value!r}")
             if f.name in ("actuator_delay", "actuator_offset") and value < 0:
                 raise ValueError(f"BusParams.{f.name} must be >= 0, got {value!r}")
+        check_ranges(self, PARAM_RANGES)
         if self.comfort_accel > self.safety_accel:
             raise ValueError(
                 f"BusParams.comfort_accel ({self.comfort_accel}) must not exceed "

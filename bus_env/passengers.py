@@ -86,6 +86,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from lexbus.bus_env.config import Real, check_ranges
 from lexbus.bus_env.params import BusParams
 
 __all__ = ["PassengerConfig", "PassengerPopulation", "PassengerReport"]
@@ -96,6 +97,25 @@ _DEFAULT_PARAMS = BusParams()
 
 # ranges whose lower bound may be 0 (all others must be > 0)
 _ZERO_OK = {"reaction_delay_range", "max_lean_range", "handle_accel_range"}
+
+#: Physically meaningful ranges of the :class:`PassengerConfig` fields (both ends of a
+#: ``*_range``); ``count`` is an int in [0, 1000].
+PASSENGER_RANGES: dict[str, Real] = {
+    "com_height_range": Real(0.1, 3.0, "m"),
+    "foot_half_length_range": Real(0.01, 0.5, "m"),
+    "reaction_delay_range": Real(0.0, 2.0, "s"),
+    "max_lean_range": Real(0.0, 1.0, "m"),
+    "lean_rate_range": Real(1e-3, 10.0, "m/s"),
+    "cop_lag_range": Real(1e-3, 1.0, "s"),
+    "handle_accel_range": Real(0.0, 20.0, "m/s^2"),
+    "step_reach_range": Real(0.01, 3.0, "m"),
+    "swing_time": Real(0.01, 5.0, "s"),
+    "step_duration_range": Real(0.01, 10.0, "s"),
+    "feedback_gain": Real(0.01, 100.0),
+    "substep": Real(1e-4, 0.1, "s"),
+    "quiescence_tol": Real(1e-12, 0.01, "m"),
+}
+_MAX_COUNT = 1000
 
 
 @dataclass(frozen=True)
@@ -162,8 +182,10 @@ class PassengerConfig:
             name = f.name
             value = getattr(self, name)
             if name == "count":
-                if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                    raise ValueError(f"PassengerConfig.count must be an int >= 0, got {value!r}")
+                if not isinstance(value, int) or isinstance(value, bool) or value < 0 \
+                        or value > _MAX_COUNT:
+                    raise ValueError(f"PassengerConfig.count must be an int in "
+                                     f"[0, {_MAX_COUNT}], got {value!r}")
                 continue
             if name.endswith("_range"):
                 if not isinstance(value, (tuple, list)) or len(value) != 2:
@@ -192,6 +214,7 @@ class PassengerConfig:
                                      f"got {value!r}")
             elif value <= 0:
                 raise ValueError(f"PassengerConfig.{name} must be > 0, got {value!r}")
+        check_ranges(self, PASSENGER_RANGES)
         if self.substep > 0.1:
             raise ValueError(f"PassengerConfig.substep must be <= 0.1 s, got {self.substep!r}")
         if self.swing_time >= self.step_duration_range[0]:

@@ -516,7 +516,8 @@ class World:
             st, ttc = light.state(t)
             if first:
                 first = False
-                l_present, l_d, l_ttc = 1.0, d, ttc
+                # d < 0 only for a bus stopped within the contact tolerance past the line: at it
+                l_present, l_d, l_ttc = 1.0, (d if d > 0.0 else 0.0), ttc
                 l_red = 1.0 if st == RED else 0.0
                 l_amber = 1.0 if st == AMBER else 0.0
             if st != GREEN:

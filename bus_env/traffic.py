@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
+from gymnasium.error import ResetNeeded
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.envs.common.action import ActionType
 from highway_env.envs.common.graphics import EnvViewer
@@ -46,7 +47,13 @@ from lexbus.bus_env.config import (
 from lexbus.bus_env.dynamics import LongitudinalDynamics, Segment
 from lexbus.bus_env.excess import combined_limit_excess, limit_excess
 from lexbus.bus_env.fall_cause import CauseTracker, FallCauseRules
-from lexbus.bus_env.gym_api import check_render_mode, read_action, warn_no_render_mode
+from lexbus.bus_env.gym_api import (
+    EpisodeSpec,
+    check_render_mode,
+    episode_steps,
+    read_action,
+    warn_no_render_mode,
+)
 from lexbus.bus_env.observation import (
     OBSERVATION_FIELDS,
     ObservationPacker,
@@ -94,13 +101,13 @@ TRAFFIC_KEYS: dict[str, Spec] = {
     "corridor_margin": Real(0.0, 10.0, "m"),
     "lanes": Integer(1, 10),
     "lane_width": Real(0.0, 20.0, "m", open_low=True),
-    "speed_limit": Real(0.0, 50.0, "m/s", open_low=True),
+    "speed_limit": Real(0.1, 50.0, "m/s"),
     "curvature_preview": Vector(Real(0.0, 1000.0, "m"), min_length=2, increasing=True),
     "policy_frequency": Optional(Real(0.0, 1000.0, "Hz", open_low=True)),
     "simulation_frequency": Optional(Real(0.0, 10000.0, "Hz", open_low=True)),
     "screen_width": _SCREEN,
     "screen_height": _SCREEN,
-    "scaling": Real(0.0, 1000.0, "px/m", open_low=True),
+    "scaling": Real(0.01, 1000.0, "px/m"),
     "centering_position": Vector(Real(0.0, 1.0), length=2),
     "show_trajectories": Flag(),
     "render_agent": Flag(),
@@ -189,7 +196,7 @@ class _BusObservation(ObservationType):
         return self.env._observe()
 
 
-class BusTrafficEnv(BusConfigured, AbstractEnv):
+class BusTrafficEnv(BusConfigured, EpisodeSpec, AbstractEnv):
     """
     ## Description
 
@@ -355,7 +362,10 @@ class BusTrafficEnv(BusConfigured, AbstractEnv):
         self.observation_view = ObservationView(self.observation_fields)
         self._packer = ObservationPacker(self.observation_fields, extra=preview_fields)
         self._step_reward = StepReward(self.reward_weights, self.dt, self.params.mass)
-        self._time_high = max(self.time_limit, _TIME_CAP) + self.dt
+        # the longest episode: reset(options={"time_limit": ...}) is accepted up to it
+        self.max_time_limit = max(self.time_limit, _TIME_CAP)
+        self.max_episode_steps = episode_steps(self.max_time_limit, self.dt)
+        self._time_high = self.max_time_limit + self.dt
         low, high = observation_bounds(
             time_limit=self._time_high,
             top_speed=lim.top_speed,
@@ -433,7 +443,7 @@ class BusTrafficEnv(BusConfigured, AbstractEnv):
             np.random.default_rng(int(s)) for s in seeds)
         self._spawn_rng = r_spawn
         self.episode_time_limit = limit
-        self._max_steps = max(1, int(math.ceil(limit / self.dt - 1e-9)))
+        self._max_steps = episode_steps(limit, self.dt)
         self._steps = 0
         self._sim_steps = 0
         self._scenario_name = name or "random"
@@ -583,6 +593,34 @@ class BusTrafficEnv(BusConfigured, AbstractEnv):
         road.events.append({"time": t, "kind": "obstacle", "object": obj.kind})
 
     # ------------------------------------------------------------------ simulation
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """highway-env's ``step``, once the action is known to be good and the env reset: a bad
+        action (``read_action``'s TypeError / ValueError) or a step before ``reset`` raises
+        with nothing changed (highway-env advances its clock before it acts)."""
+        if self.road is None:
+            raise ResetNeeded("BusTraffic-v0: call reset() before step()")
+        read_action(action)
+        return super().step(action)
+
+    def true_state(self) -> tuple[np.ndarray, float, float, float]:
+        """``(observation, time, speed, accel)`` of the bus as the last ``step`` / ``reset``
+        left it: a fresh copy of the observation it returned and, as float64, its
+        ``info["time"]`` (s), ``info["speed"]`` (m/s) and ``info["accel"]`` (m/s^2), exactly.
+        No side effects; ``ResetNeeded`` before the first ``reset``."""
+        if self.road is None:
+            raise ResetNeeded("BusTraffic-v0: call reset() before true_state()")
+        dyn = self.dynamics
+        return (self._observe(), float(self._steps * self.dt), float(dyn.speed),
+                float(dyn.accel))
+
+    def __getstate__(self) -> dict[str, Any]:
+        # pickles hold the whole simulation but not the viewer (a window or a surface) nor a
+        # video recorder, like highway-env's own deepcopy; a copy opens its own viewer
+        state = self.__dict__.copy()
+        state["viewer"] = None
+        state["_record_video_wrapper"] = None
+        return state
+
     def _simulate(self, action: Any = None) -> None:
         """One control period: ``substeps`` highway-env simulation steps with the same jerk."""
         self.action_type.act(action)

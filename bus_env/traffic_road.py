@@ -359,7 +359,9 @@ class TrafficRoad(Road):
     ``coords`` maps ``id(road user)`` to its route coordinates ``(s, lat, segment)``, refreshed
     by :meth:`refresh` after every simulation step; vehicles' :meth:`neighbour_vehicles` and
     distances use them. Objects with ``blocks_lane = False`` (pedestrians on the sidewalk) are
-    not neighbours.
+    not neighbours. ``events`` name road users by :meth:`user_number`, not by ``id``.
+
+    Copies (``copy.deepcopy``) and pickles rekey ``coords`` by the copied road users' ids.
     """
 
     def __init__(self, frame: RouteFrame, np_random: np.random.Generator,
@@ -372,6 +374,32 @@ class TrafficRoad(Road):
         self.bus: Any = None
         self.events: list[dict[str, Any]] = []
         self._half_lane = 0.5 * frame.lane_width + 1.0  # highway-env's on_lane margin of 1 m
+        self._numbered = 0
+
+    def user_number(self, obj: Any) -> int:
+        """The number naming road user ``obj`` in ``events``: 0, 1, ... in the order of their
+        first mention, the same in copies and in every run of a seeded episode (an ``id`` is
+        neither)."""
+        n = getattr(obj, "road_user_number", None)
+        if n is None:
+            n = obj.road_user_number = self._numbered
+            self._numbered += 1
+        return n
+
+    def __getstate__(self) -> dict[str, Any]:
+        # coords are keyed by id(road user): store them with the road users themselves (a
+        # copy's or an unpickled road's users have other ids); entries of users no longer on
+        # the road are dropped
+        state = self.__dict__.copy()
+        coords = self.coords
+        state["coords"] = [(o, coords[id(o)]) for group in (self.vehicles, self.objects)
+                           for o in group if id(o) in coords]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state = dict(state)
+        state["coords"] = {id(o): c for o, c in state["coords"]}
+        self.__dict__.update(state)
 
     def hint_of(self, obj: Any) -> int:
         c = self.coords.get(id(obj))

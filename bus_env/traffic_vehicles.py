@@ -310,14 +310,16 @@ class TrafficCar(FloatSteering, IDMVehicle):
                     self.target_lane_index = (self.lane_index[0], self.lane_index[1],
                                               frame.bus_lane)
                     self.cut_in_done = True
-                    road.events.append({"time": t, "kind": "cut_in", "vehicle": id(self)})
+                    road.events.append({"time": t, "kind": "cut_in",
+                                        "vehicle": road.user_number(self)})
 
     def _start_brake(self, t: float, decel: float, duration: float) -> None:
         self.braking = True
         self.brake_decel = decel
         self.brake_until = t + duration
         self.color = BRAKING_COLOR
-        self.road.events.append({"time": t, "kind": "hard_brake", "vehicle": id(self),
+        self.road.events.append({"time": t, "kind": "hard_brake",
+                                 "vehicle": self.road.user_number(self),
                                  "decel": decel, "duration": duration})
 
     def act(self, action: Any = None) -> None:
@@ -475,7 +477,7 @@ class RoadPedestrian(Landmark):
             if self.steps_in and 0.0 <= self.s - bus_front <= self.trigger_distance:
                 self.state = "walking"
                 self.road.events.append({"time": t - dt, "kind": "step_in",
-                                         "pedestrian": id(self)})
+                                         "pedestrian": self.road.user_number(self)})
             return
         if self.state == "walking":
             self.lat = max(0.0, self.lat - self.walk_speed * dt)

@@ -68,6 +68,10 @@ def record_episode(env_id: str = "BusTraffic-v0", out: str | os.PathLike = "vide
 
     prefix = name or env_id.replace("-v0", "").lower()
     env = gym.make(env_id, config=config or {}, render_mode="rgb_array")
+    if time_limit is not None and time_limit > env.unwrapped.max_time_limit:
+        # episodes are only as long as the configured time limit allows (the observation bound)
+        env = gym.make(env_id, config={**(config or {}), "time_limit": time_limit},
+                       render_mode="rgb_array")
     video = RecordVideo(env, str(out), episode_trigger=lambda episode: episode == 0,
                         name_prefix=prefix, disable_logger=True)
     base = env.unwrapped

@@ -86,7 +86,7 @@ def test_merge_names_unknown_keys_and_keeps_the_defaults() -> None:
 def test_dataclasses_from_dicts() -> None:
     p = BusParams()
     assert c.build_dataclass("params", p, BusParams) is p
-    assert c.build_dataclass("params", {"mass": 1.0}, BusParams).mass == 1.0
+    assert c.build_dataclass("params", {"mass": 12000.0}, BusParams).mass == 12000.0
     with pytest.raises(ValueError, match="unknown config key 'params.mas'"):
         c.build_dataclass("params", {"mas": 1.0}, BusParams)
     with pytest.raises(ValueError, match=r"config\['params'\]: BusParams.mass"):
@@ -129,8 +129,8 @@ def test_every_config_key_has_a_spec(env: type, own: dict, sections: set[str]) -
 
 @pytest.mark.parametrize("env", [BusDecelEnv, BusTrafficEnv])
 @pytest.mark.parametrize("config, match", [
-    ({"dt": 2.0}, r"config\['dt'\] must be in \(0, 1\] s"),
-    ({"sensor_range": 5000.0}, r"sensor_range.*\(0, 1000\] m"),
+    ({"dt": 2.0}, r"config\['dt'\] must be in \[0.001, 1\] s"),
+    ({"sensor_range": 5000.0}, r"sensor_range.*\[1, 1000\] m"),
     ({"initial_speed_ratio": [0.5, 3.0]}, r"initial_speed_ratio\[1\]"),
     ({"reward": {"arrival": -1.0}}, r"reward.arrival"),
     ({"reward": {"arival": 1.0}}, r"unknown config key 'reward.arival'"),
