@@ -42,6 +42,12 @@ def controller_style(name: str) -> tuple[Any, str]:
     return colour, _HATCHES[(index // 10) % len(_HATCHES)] if index >= 10 else ""
 
 
+def nonnegative_error_bars(means: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """(2, n) asymmetric error bars of a metric that is >= 0: the lower arm stops at 0."""
+    lower = np.minimum(half, np.where(np.isfinite(means), np.maximum(means, 0.0), 0.0))
+    return np.vstack([lower, half])
+
+
 def _ordered(names: Any) -> list[str]:
     """Controller names in registry order (unknown names after, alphabetically)."""
     known = {n: i for i, n in enumerate(CONTROLLERS)}
@@ -84,11 +90,9 @@ def draw_metric_bars(rows: list[dict[str, Any]], path: Path) -> Path:
                     for s in suites]
             means = np.array([v for v, _ in vals])
             half = np.array([e for _, e in vals])
-            # every metric here is >= 0: the interval is clipped at 0, not drawn below it
-            lower = np.minimum(half, np.where(np.isfinite(means), np.maximum(means, 0.0), 0.0))
             colour, hatch = controller_style(c)
             ax.bar(x + (i - (len(controllers) - 1) / 2) * width, means, width,
-                   yerr=np.vstack([lower, half]), color=colour, hatch=hatch, label=c,
+                   yerr=nonnegative_error_bars(means, half), color=colour, hatch=hatch, label=c,
                    capsize=1.5, error_kw={"elinewidth": 0.6}, edgecolor="white", linewidth=0.3)
         ax.set_ylim(bottom=0.0)
         ax.set_xticks(x, suites, rotation=20, fontsize=7)

@@ -7,9 +7,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from lexbus.evaluation.bench_plots import controller_style
+from lexbus.evaluation.bench_plots import controller_style, nonnegative_error_bars
 
 SUITE_FILES = {
     "bad-yaml.yaml": "suites: [1, 2\n",
@@ -77,6 +78,11 @@ def test_controller_colours_are_fixed_by_name() -> None:
     assert controller_style("lexmpc-strict") == a
     assert controller_style("idm") != a
     assert controller_style("my-own-controller") == controller_style("my-own-controller")
+
+
+def test_error_bars_of_nonnegative_metrics_stop_at_zero() -> None:
+    bars = nonnegative_error_bars(np.array([0.1, 2.0, np.nan]), np.array([0.5, 0.5, 0.0]))
+    assert bars[0].tolist() == [0.1, 0.5, 0.0] and bars[1].tolist() == [0.5, 0.5, 0.0]
 
 
 def test_bench_prints_a_column_legend(tmp_path: Path) -> None:
