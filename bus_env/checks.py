@@ -5,7 +5,8 @@
 ``low``; :func:`require_choice`: a field is one of a few values. They raise ``ValueError``
 naming the first field that is not, with the range (or the choices) and the value. They live at
 the bottom layer, so that ``bus_env``, ``controllers``, ``training`` and ``evaluation`` share
-them (docs/design.md, "Parts and dependencies"); they import nothing of lexbus.
+them (docs/design.md, "Parts and dependencies"). A number's range check is the config
+validator's own (:class:`lexbus.bus_env.config.Real`): one rule for config keys and parameters.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import math
 import numbers
 from collections.abc import Iterable, Sequence
 from typing import Any
+
+from lexbus.bus_env.config import Real
 
 __all__ = ["require_choice", "require_finite", "require_int"]
 
@@ -33,15 +36,11 @@ def require_finite(obj: Any, names: Iterable[str], *, low: float = 0.0, strict: 
         store: write each checked field back as a Python float (``object.__setattr__``: frozen
             dataclasses too).
     """
-    op = ">" if strict else ">="
+    spec = Real(low, math.inf, open_low=strict)
     for name in names:
-        value = getattr(obj, name)
-        if (isinstance(value, bool) or not isinstance(value, numbers.Real)
-                or not math.isfinite(value) or value < low or (strict and value == low)):
-            raise ValueError(f"{_label(obj, label, name)} must be a finite number {op} {low:g}, "
-                             f"got {value!r}")
+        value = spec.check_as(_label(obj, label, name), getattr(obj, name))
         if store:
-            object.__setattr__(obj, name, float(value))
+            object.__setattr__(obj, name, value)
 
 
 def require_int(obj: Any, names: Iterable[str], *, low: int = 0,

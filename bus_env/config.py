@@ -58,7 +58,8 @@ class Real(NamedTuple):
 
     def describe(self) -> str:
         """The range as text, e.g. ``"(0, 1] s"``."""
-        text = f"{'(' if self.open_low else '['}{_fmt(self.lo)}, {_fmt(self.hi)}]"
+        close = ")" if self.hi == INF and not self.inf_ok else "]"
+        text = f"{'(' if self.open_low else '['}{_fmt(self.lo)}, {_fmt(self.hi)}{close}"
         if self.unit:
             text += f" {self.unit}"
         if self.inf_ok:

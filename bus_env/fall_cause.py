@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lexbus.bus_env.checks import require_finite, require_int
 from lexbus.bus_env.params import BusParams
 
 #: Every cause, in the order of precedence of :meth:`FallCauseRules.classify`; ``lateral``
@@ -74,16 +75,12 @@ class FallCauseRules:
     tolerance: float = 1e-3
 
     def __post_init__(self) -> None:
-        for name in ("comfort_accel", "safety_accel", "window", "rest_speed",
-                     "oscillation_amplitude", "launch_accel", "onset_accel", "onset_jerk",
-                     "tolerance"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"FallCauseRules.{name} must be a finite number > 0, got {value}")
+        require_finite(self, ("comfort_accel", "safety_accel", "window", "rest_speed",
+                              "oscillation_amplitude", "launch_accel", "onset_accel",
+                              "onset_jerk", "tolerance"))
+        require_int(self, ("oscillation_reversals",), low=1)
         if self.safety_accel <= self.comfort_accel:
             raise ValueError("FallCauseRules.safety_accel must exceed comfort_accel")
-        if self.oscillation_reversals < 1:
-            raise ValueError("FallCauseRules.oscillation_reversals must be >= 1")
 
     @classmethod
     def from_params(cls, params: BusParams, **kwargs: float) -> FallCauseRules:
