@@ -374,13 +374,18 @@ _PASSING_STEPS: tuple[type, ...] = (gym.Wrapper, gym.ObservationWrapper, gym.Rew
     _known("TimeLimit", "OrderEnforcing", "PassiveEnvChecker", "RecordEpisodeStatistics",
            "FrameStackObservation", "TimeAwareObservation", "NormalizeReward", "RecordVideo",
            "RenderCollection", "HumanRendering")
-#: The same, named (not imported: the controllers do not depend on stable-baselines3).
-_PASSING_STEP_NAMES = ("stable_baselines3.common.monitor.Monitor",)
+#: The same, named (not imported: the controllers depend on neither stable-baselines3 nor
+#: rl-zoo3). Importing rl-zoo3 replaces gymnasium's ``TimeLimit`` by its ``PatchedTimeLimit``
+#: (same step, plus an info key), so both time limits are named here, whichever came first.
+_BOOKKEEPING_NAMES = ("stable_baselines3.common.monitor.Monitor",
+                      "rl_zoo3.gym_patches.PatchedTimeLimit",
+                      "gymnasium.wrappers.common.TimeLimit")
+_PASSING_STEP_NAMES = _BOOKKEEPING_NAMES
 #: Wrappers that return the inner env's observation and info objects as they are (adding keys
 #: at most): with only these in between, the shield takes what its ``env.step`` returns.
 _IDENTITY_OBSERVATION: tuple[type, ...] = _known("TimeLimit", "OrderEnforcing",
                                                  "PassiveEnvChecker", "RecordEpisodeStatistics")
-_IDENTITY_OBSERVATION_NAMES = ("stable_baselines3.common.monitor.Monitor",)
+_IDENTITY_OBSERVATION_NAMES = _BOOKKEEPING_NAMES
 _RESCALE = getattr(gym_wrappers, "RescaleAction", None)
 _CLIP = getattr(gym_wrappers, "ClipAction", None)
 #: Tolerance of the action round trip (normalised units: 1e-5 x max_jerk x dt ~ 1e-5 m/s^2).

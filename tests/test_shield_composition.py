@@ -210,6 +210,16 @@ def test_observation_wrapper_inside_protects_as_the_plain_shield(
     assert np.shape(obs) == env.observation_space.shape
 
 
+def test_rl_zoo3_patched_time_limit_inside_protects(reference: list[np.ndarray]) -> None:
+    """Importing rl-zoo3 replaces gymnasium's TimeLimit by its PatchedTimeLimit (same step)."""
+    patches = pytest.importorskip("rl_zoo3.gym_patches")
+    env = MPCShield(patches.PatchedTimeLimit(base_env(), max_episode_steps=10_000))
+    runs = drive(env)
+    assert_protected(runs)
+    for got, want in zip(trace(runs), reference, strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
 @pytest.mark.parametrize("name", list(ACTION_INSIDE))
 def test_action_wrapper_inside_is_inverted(name: str, reference: list[np.ndarray]) -> None:
     env = MPCShield(ACTION_INSIDE[name](base_env()))
