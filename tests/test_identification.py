@@ -206,3 +206,15 @@ def test_cli_reports_bad_logs_as_usage_errors(tmp_path: Path) -> None:
     with pytest.raises(SystemExit) as err:
         identify_cli.main([str(path)])
     assert err.value.code == 2
+
+
+def test_bootstrap_shows_progress_over_every_resample() -> None:
+    seen: list[int] = []
+
+    def progress(draws):  # what lexbus identify passes: a tqdm wrapper
+        seen.append(len(draws))
+        return draws
+
+    est = identify(synthetic_log(0.2, 0.42, period=0.1), IdentificationSettings(bootstrap=7),
+                   progress=progress)
+    assert seen == [7] and est.bootstrap_delays.size == 7
