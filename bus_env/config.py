@@ -7,15 +7,19 @@ A *spec* checks one value and names the key and the allowed range in its ``Value
 
 :func:`check_table` applies a table ``{key: spec}`` to a config dict (dotted keys reach into
 nested dicts, ``"render.width"``). :class:`Section` does the same for a frozen dataclass whose
-fields carry their spec (:func:`spec_field`): the spawn models, the reward weights. :func:`merge`
-lays a user's config over the defaults, where an unknown key is a ``ValueError`` naming it.
+fields carry their spec (:func:`spec_field`): the spawn models, the reward weights; the
+parameter dataclasses (``BusParams``, ...) check theirs the same way, named ``<class>.<field>``
+(:class:`lexbus.bus_env.checks.Checked`). Every spec's ``check`` takes an optional ``key``, the
+function that turns the name into the label of its messages (default ``config['<name>']``).
+:func:`merge` lays a user's config over the defaults, where an unknown key is a ``ValueError``
+naming it.
 """
 
 from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import field, fields
 from typing import Any, ClassVar, NamedTuple, Protocol
 
@@ -34,12 +38,17 @@ def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
+#: How a spec's messages name a value: ``key(name)``, by default ``config['<name>']``.
+Key = Callable[[str], str]
+
+
 class Spec(Protocol):
-    """Checks one config value: returns it normalised or raises a ``ValueError`` naming it.
+    """Checks one config value: returns it normalised or raises a ``ValueError`` naming it
+    (``key(name)``).
 
     The specs below are immutable (named tuples of their parameters)."""
 
-    def check(self, name: str, value: Any) -> Any: ...
+    def check(self, name: str, value: Any, key: Key = _key) -> Any: ...
 
 
 class Real(NamedTuple):
@@ -66,8 +75,8 @@ class Real(NamedTuple):
             text += " or inf"
         return text
 
-    def check(self, name: str, value: Any) -> float:
-        return self.check_as(_key(name), value)
+    def check(self, name: str, value: Any, key: Key = _key) -> float:
+        return self.check_as(key(name), value)
 
     def check_as(self, label: str, value: Any) -> float:
         """:meth:`check` with the value named ``label`` in the message (e.g. a dataclass's
@@ -92,6 +101,10 @@ class Real(NamedTuple):
 
 #: A probability in [0, 1].
 PROBABILITY = Real(0.0, 1.0)
+#: A finite real number > 0.
+POSITIVE = Real(0.0, INF, open_low=True)
+#: A finite real number >= 0.
+NONNEGATIVE = Real(0.0, INF)
 
 
 class Integer(NamedTuple):
@@ -101,10 +114,10 @@ class Integer(NamedTuple):
     hi: int
     unit: str = ""
 
-    def check(self, name: str, value: Any) -> int:
+    def check(self, name: str, value: Any, key: Key = _key) -> int:
         if isinstance(value, bool) or not isinstance(value, int) or not self.lo <= value <= self.hi:
             unit = f" {self.unit}" if self.unit else ""
-            raise ValueError(f"{_key(name)} must be an int in [{self.lo}, {self.hi}]{unit}, "
+            raise ValueError(f"{key(name)} must be an int in [{self.lo}, {self.hi}]{unit}, "
                              f"got {value!r}")
         return value
 
@@ -114,12 +127,12 @@ class Flag(NamedTuple):
 
     none_ok: bool = False
 
-    def check(self, name: str, value: Any) -> bool | None:
+    def check(self, name: str, value: Any, key: Key = _key) -> bool | None:
         if value is None and self.none_ok:
             return None
         if not isinstance(value, bool):
             what = "a bool or None" if self.none_ok else "a bool"
-            raise ValueError(f"{_key(name)} must be {what}, got {value!r}")
+            raise ValueError(f"{key(name)} must be {what}, got {value!r}")
         return value
 
 
@@ -129,11 +142,11 @@ class Choice(NamedTuple):
     options: tuple[str, ...]
     none_ok: bool = False
 
-    def check(self, name: str, value: Any) -> Any:
+    def check(self, name: str, value: Any, key: Key = _key) -> Any:
         if value is None and self.none_ok:
             return None
         if not isinstance(value, str) or value not in self.options:
-            raise ValueError(f"{_key(name)}: unknown value {value!r}; valid: "
+            raise ValueError(f"{key(name)}: unknown value {value!r}; valid: "
                              f"{', '.join(self.options)}")
         return value
 
@@ -143,26 +156,28 @@ class Optional(NamedTuple):
 
     spec: Spec
 
-    def check(self, name: str, value: Any) -> Any:
-        return None if value is None else self.spec.check(name, value)
+    def check(self, name: str, value: Any, key: Key = _key) -> Any:
+        return None if value is None else self.spec.check(name, value, key)
 
 
 class Pair(NamedTuple):
     """A ``[low, high]`` pair of ``item`` values with low <= high, returned as a tuple; a single
-    number means ``[x, x]``."""
+    number means ``[x, x]`` (unless not ``single``)."""
 
     item: Real
+    single: bool = True
 
-    def check(self, name: str, value: Any) -> tuple[float, float]:
-        if isinstance(value, _NUMBER_TYPES) and not isinstance(value, (bool, np.bool_)):
+    def check(self, name: str, value: Any, key: Key = _key) -> tuple[float, float]:
+        if (self.single and isinstance(value, _NUMBER_TYPES)
+                and not isinstance(value, (bool, np.bool_))):
             value = (value, value)
         if not isinstance(value, (list, tuple)) or len(value) != 2:
-            raise ValueError(f"{_key(name)} must be a [low, high] pair in "
+            raise ValueError(f"{key(name)} must be a [low, high] pair in "
                              f"{self.item.describe()}, got {value!r}")
-        lo = self.item.check(f"{name}[0]", value[0])
-        hi = self.item.check(f"{name}[1]", value[1])
+        lo = self.item.check(f"{name}[0]", value[0], key)
+        hi = self.item.check(f"{name}[1]", value[1], key)
         if lo > hi:
-            raise ValueError(f"{_key(name)} must have low <= high, got {value!r}")
+            raise ValueError(f"{key(name)} must have low <= high, got {value!r}")
         return (lo, hi)
 
 
@@ -175,16 +190,16 @@ class Vector(NamedTuple):
     min_length: int = 0
     increasing: bool = False
 
-    def check(self, name: str, value: Any) -> list[float]:
+    def check(self, name: str, value: Any, key: Key = _key) -> list[float]:
         n = len(value) if isinstance(value, (list, tuple)) else -1
         if n < 0 or (self.length is not None and n != self.length) or n < self.min_length:
             size = (f"{self.length}" if self.length is not None
                     else f">= {self.min_length}")
-            raise ValueError(f"{_key(name)} must be a list of {size} values in "
+            raise ValueError(f"{key(name)} must be a list of {size} values in "
                              f"{self.item.describe()}, got {value!r}")
-        out = [self.item.check(f"{name}[{i}]", v) for i, v in enumerate(value)]
+        out = [self.item.check(f"{name}[{i}]", v, key) for i, v in enumerate(value)]
         if self.increasing and any(b <= a for a, b in zip(out, out[1:], strict=False)):
-            raise ValueError(f"{_key(name)} must increase strictly, got {value!r}")
+            raise ValueError(f"{key(name)} must increase strictly, got {value!r}")
         return out
 
 
@@ -201,24 +216,24 @@ def check_table(cfg: Mapping[str, Any], table: Mapping[str, Spec]) -> dict[str, 
     return {key: spec.check(key, lookup(cfg, key)) for key, spec in table.items()}
 
 
-def check_ranges(obj: Any, ranges: Mapping[str, Real]) -> None:
-    """Check the fields of a dataclass instance ``obj`` named in ``ranges`` (a number, or a
-    ``(low, high)`` pair whose ends are both checked): a ``ValueError`` naming
-    ``<class>.<field>`` and its range."""
-    cls = type(obj).__name__
-    for name, spec in ranges.items():
-        value = getattr(obj, name)
-        if isinstance(value, (tuple, list)):
-            for i, v in enumerate(value):
-                spec.check_as(f"{cls}.{name}[{i}]", v)
-        else:
-            spec.check_as(f"{cls}.{name}", value)
-
-
 # ---------------------------------------------------------------------------- dataclasses
 def spec_field(default: Any, spec: Spec) -> Any:
-    """A dataclass field with its default and the spec that checks it (:class:`Section`)."""
+    """A dataclass field with its default and the spec that checks it (:class:`Section`,
+    :class:`lexbus.bus_env.checks.Checked`)."""
     return field(default=default, metadata={"spec": spec})
+
+
+def field_specs(cls: type) -> dict[str, Spec]:
+    """``{field: spec}`` of the :func:`spec_field`\\ s of the dataclass ``cls``."""
+    return {f.name: f.metadata["spec"] for f in fields(cls) if "spec" in f.metadata}
+
+
+def checked_fields(obj: Any, prefix: str = "", key: Key = _key) -> list[tuple[str, Spec, Any]]:
+    """``(field, spec, checked value)`` of each :func:`spec_field` of the dataclass instance
+    ``obj``, checked by its spec in field order (named ``prefix + field``, labelled by ``key``):
+    the first that fails raises its ``ValueError``."""
+    return [(name, spec, spec.check(prefix + name, getattr(obj, name), key))
+            for name, spec in field_specs(type(obj)).items()]
 
 
 class Section:
@@ -232,11 +247,9 @@ class Section:
     prefix: ClassVar[str] = ""
 
     def __post_init__(self) -> None:
-        for f in fields(self):  # type: ignore[arg-type]
-            spec = f.metadata["spec"]
-            checked = spec.check(f"{self.prefix}.{f.name}", getattr(self, f.name))
+        for name, spec, checked in checked_fields(self, f"{self.prefix}."):
             if isinstance(spec, Pair):
-                object.__setattr__(self, f.name, checked)
+                object.__setattr__(self, name, checked)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | None) -> Any:

@@ -43,7 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from lexbus.bus_env.config import Real, check_ranges
+from lexbus.bus_env.checks import Checked
+from lexbus.bus_env.config import Real, Spec, field_specs, spec_field
 from lexbus.bus_env.params import BusParams
 
 Segment = tuple[float, float, float]
@@ -52,22 +53,10 @@ Segment = tuple[float, float, float]
 _INF = math.inf
 
 
-def _check_fields(obj: Any, allow_zero: Sequence[str] = ()) -> None:
-    for f in fields(obj):
-        value = getattr(obj, f.name)
-        name = f"{type(obj).__name__}.{f.name}"
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{name} must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"{name} must be finite, got {value!r}")
-        if value < 0 or (value == 0 and f.name not in allow_zero):
-            bound = ">= 0" if f.name in allow_zero else "> 0"
-            raise ValueError(f"{name} must be {bound}, got {value!r}")
-
-
 @dataclass(frozen=True)
-class PhysicalLimits:
-    """What a 12 m, 19 t city bus can physically do (SI units).
+class PhysicalLimits(Checked):
+    """What a 12 m, 19 t city bus can physically do (SI units; each field in its physically
+    meaningful range, Python numbers only, :class:`~lexbus.bus_env.checks.Checked`).
 
     Attributes:
         max_jerk: largest |jerk| the drive and brakes can produce (m/s^3). Pneumatic brakes must
@@ -91,29 +80,20 @@ class PhysicalLimits:
             floating point can miss by ~1e-5 m/s, leaving the bus creeping forever.
     """
 
-    max_jerk: float = 10.0
-    max_traction_accel: float = 1.5
-    max_brake_decel: float = 6.5
-    top_speed: float = 13.89
-    standstill_speed: float = 1e-3
-
-    def __post_init__(self) -> None:
-        _check_fields(self)
-        check_ranges(self, LIMIT_RANGES)
+    max_jerk: float = spec_field(10.0, Real(0.01, 100.0, "m/s^3"))
+    max_traction_accel: float = spec_field(1.5, Real(0.01, 20.0, "m/s^2"))
+    max_brake_decel: float = spec_field(6.5, Real(0.01, 20.0, "m/s^2"))
+    top_speed: float = spec_field(13.89, Real(0.1, 50.0, "m/s"))
+    standstill_speed: float = spec_field(1e-3, Real(1e-6, 0.1, "m/s"))
+    numpy_numbers = False
 
 
 #: Physically meaningful ranges of the :class:`PhysicalLimits` fields.
-LIMIT_RANGES: dict[str, Real] = {
-    "max_jerk": Real(0.01, 100.0, "m/s^3"),
-    "max_traction_accel": Real(0.01, 20.0, "m/s^2"),
-    "max_brake_decel": Real(0.01, 20.0, "m/s^2"),
-    "top_speed": Real(0.1, 50.0, "m/s"),
-    "standstill_speed": Real(1e-6, 0.1, "m/s"),
-}
+LIMIT_RANGES: dict[str, Spec] = field_specs(PhysicalLimits)
 
 
 @dataclass(frozen=True)
-class ActuatorModel:
+class ActuatorModel(Checked):
     """Deviations of the real actuators from the commanded jerk (Sec. VI), all off by default.
 
     Attributes:
@@ -127,13 +107,10 @@ class ActuatorModel:
             (it enters as a jerk, so the acceleration stays continuous).
     """
 
-    delay: float = 0.0
-    offset: float = 0.0
-    noise_std: float = 0.0
-
-    def __post_init__(self) -> None:
-        _check_fields(self, allow_zero=("delay", "offset", "noise_std"))
-        check_ranges(self, ACTUATOR_RANGES)
+    delay: float = spec_field(0.0, Real(0.0, 5.0, "s"))
+    offset: float = spec_field(0.0, Real(0.0, 5.0, "m/s^2"))
+    noise_std: float = spec_field(0.0, Real(0.0, 5.0, "m/s^2"))
+    numpy_numbers = False
 
     @property
     def is_ideal(self) -> bool:
@@ -142,11 +119,7 @@ class ActuatorModel:
 
 #: Physically meaningful ranges of the :class:`ActuatorModel` fields (the paper's bus: 0.2 s,
 #: 0.42 m/s^2).
-ACTUATOR_RANGES: dict[str, Real] = {
-    "delay": Real(0.0, 5.0, "s"),
-    "offset": Real(0.0, 5.0, "m/s^2"),
-    "noise_std": Real(0.0, 5.0, "m/s^2"),
-}
+ACTUATOR_RANGES: dict[str, Spec] = field_specs(ActuatorModel)
 
 ACTUATOR_PRESETS: tuple[str, ...] = ("ideal", "paper")
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lexbus.bus_env.checks import require_finite, require_int
+from lexbus.bus_env.checks import POSITIVE, Checked, require_int, spec_field
 from lexbus.bus_env.params import BusParams
 
 #: Every cause, in the order of precedence of :meth:`FallCauseRules.classify`; ``lateral``
@@ -47,8 +47,9 @@ CAUSES: tuple[str, ...] = ("stop_jolt", "braking_above_a_max", "braking_above_a_
 
 
 @dataclass(frozen=True)
-class FallCauseRules:
-    """Thresholds of the cause attribution (SI units).
+class FallCauseRules(Checked):
+    """Thresholds of the cause attribution (SI units; every threshold > 0, ``safety_accel``
+    above ``comfort_accel``).
 
     Attributes:
         comfort_accel: a_c (m/s²), eq. (4).
@@ -63,21 +64,19 @@ class FallCauseRules:
         tolerance: margin (m/s²) above a limit before it counts as exceeded.
     """
 
-    comfort_accel: float = 1.23
-    safety_accel: float = 3.7
-    window: float = 2.0
-    rest_speed: float = 0.05
+    comfort_accel: float = spec_field(1.23, POSITIVE)
+    safety_accel: float = spec_field(3.7, POSITIVE)
+    window: float = spec_field(2.0, POSITIVE)
+    rest_speed: float = spec_field(0.05, POSITIVE)
     oscillation_reversals: int = 3
-    oscillation_amplitude: float = 0.3
-    launch_accel: float = 0.3
-    onset_accel: float = 0.3
-    onset_jerk: float = 2.0
-    tolerance: float = 1e-3
+    oscillation_amplitude: float = spec_field(0.3, POSITIVE)
+    launch_accel: float = spec_field(0.3, POSITIVE)
+    onset_accel: float = spec_field(0.3, POSITIVE)
+    onset_jerk: float = spec_field(2.0, POSITIVE)
+    tolerance: float = spec_field(1e-3, POSITIVE)
 
     def __post_init__(self) -> None:
-        require_finite(self, ("comfort_accel", "safety_accel", "window", "rest_speed",
-                              "oscillation_amplitude", "launch_accel", "onset_accel",
-                              "onset_jerk", "tolerance"))
+        super().__post_init__()
         require_int(self, ("oscillation_reversals",), low=1)
         if self.safety_accel <= self.comfort_accel:
             raise ValueError("FallCauseRules.safety_accel must exceed comfort_accel")

@@ -7,37 +7,20 @@ ICRA 2021 (sections cited per field). SI units throughout.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
-from lexbus.bus_env.config import Real, check_ranges
-
-#: Physically meaningful ranges of the :class:`BusParams` fields (SI units); ``N`` is an int
-#: in [2, 1000].
-PARAM_RANGES: dict[str, Real] = {
-    "T": Real(0.01, 10.0, "s"),
-    "comfort_accel": Real(0.01, 20.0, "m/s^2"),
-    "safety_accel": Real(0.01, 20.0, "m/s^2"),
-    "max_speed": Real(0.1, 50.0, "m/s"),
-    "nominal_speed": Real(0.1, 50.0, "m/s"),
-    "foot_half_length": Real(0.01, 0.5, "m"),
-    "com_height": Real(0.1, 3.0, "m"),
-    "gravity": Real(1.0, 30.0, "m/s^2"),
-    "alpha": Real(1e-9, 1e12),
-    "beta": Real(1e-9, 1e12),
-    "gamma": Real(1e-9, 1e6),
-    "actuator_delay": Real(0.0, 5.0, "s"),
-    "actuator_offset": Real(0.0, 5.0, "m/s^2"),
-    "length": Real(1.0, 30.0, "m"),
-    "width": Real(0.5, 5.0, "m"),
-    "mass": Real(100.0, 1e6, "kg"),
-}
-_MAX_N = 1000
+from lexbus.bus_env.checks import Checked
+from lexbus.bus_env.config import Integer, Real, Spec, field_specs, spec_field
 
 
 @dataclass(frozen=True)
-class BusParams:
+class BusParams(Checked):
     """Constants of the bus, its passengers and the MPC of the paper.
+
+    Every field carries its physically meaningful range (SI units), checked when an instance is
+    made (:class:`~lexbus.bus_env.checks.Checked`; Python numbers only), and ``comfort_accel``
+    must not exceed ``safety_accel``.
 
     Attributes:
         T: MPC interval (s); jerk is constant on each interval, eq. (2).
@@ -55,42 +38,27 @@ class BusParams:
         length, width: bus dimensions (m); mass (kg). Fig. 1.
     """
 
-    T: float = 1.0
-    N: int = 12
-    comfort_accel: float = 1.23
-    safety_accel: float = 3.70
-    max_speed: float = 11.11
-    nominal_speed: float = 11.11
-    foot_half_length: float = 0.12
-    com_height: float = 1.0
-    gravity: float = 9.8
-    alpha: float = 5.0e7
-    beta: float = 5.0e7
-    gamma: float = 1.5
-    actuator_delay: float = 0.2
-    actuator_offset: float = 0.42
-    length: float = 12.0
-    width: float = 2.55
-    mass: float = 19000.0
+    T: float = spec_field(1.0, Real(0.01, 10.0, "s"))
+    N: int = spec_field(12, Integer(2, 1000))
+    comfort_accel: float = spec_field(1.23, Real(0.01, 20.0, "m/s^2"))
+    safety_accel: float = spec_field(3.70, Real(0.01, 20.0, "m/s^2"))
+    max_speed: float = spec_field(11.11, Real(0.1, 50.0, "m/s"))
+    nominal_speed: float = spec_field(11.11, Real(0.1, 50.0, "m/s"))
+    foot_half_length: float = spec_field(0.12, Real(0.01, 0.5, "m"))
+    com_height: float = spec_field(1.0, Real(0.1, 3.0, "m"))
+    gravity: float = spec_field(9.8, Real(1.0, 30.0, "m/s^2"))
+    alpha: float = spec_field(5.0e7, Real(1e-9, 1e12))
+    beta: float = spec_field(5.0e7, Real(1e-9, 1e12))
+    gamma: float = spec_field(1.5, Real(1e-9, 1e6))
+    actuator_delay: float = spec_field(0.2, Real(0.0, 5.0, "s"))
+    actuator_offset: float = spec_field(0.42, Real(0.0, 5.0, "m/s^2"))
+    length: float = spec_field(12.0, Real(1.0, 30.0, "m"))
+    width: float = spec_field(2.55, Real(0.5, 5.0, "m"))
+    mass: float = spec_field(19000.0, Real(100.0, 1e6, "kg"))
+    numpy_numbers = False
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name == "N":
-                if not isinstance(value, int) or isinstance(value, bool) or value < 2 \
-                        or value > _MAX_N:
-                    raise ValueError(f"BusParams.N must be an int in [2, {_MAX_N}], "
-                                     f"got {value!r}")
-                continue
-            if not isinstance(value, (int, float)) or isinstance(value, bool):
-                raise ValueError(f"BusParams.{f.name} must be a number, got {value!r}")
-            if not value == value or value in (float("inf"), float("-inf")):
-                raise ValueError(f"BusParams.{f.name} must be finite, got {value!r}")
-            if f.name not in ("actuator_delay", "actuator_offset") and value <= 0:
-                raise ValueError(f"BusParams.{f.name} must be > 0, got {value!r}")
-            if f.name in ("actuator_delay", "actuator_offset") and value < 0:
-                raise ValueError(f"BusParams.{f.name} must be >= 0, got {value!r}")
-        check_ranges(self, PARAM_RANGES)
+        super().__post_init__()
         if self.comfort_accel > self.safety_accel:
             raise ValueError(
                 f"BusParams.comfort_accel ({self.comfort_accel}) must not exceed "
@@ -110,3 +78,7 @@ class BusParams:
     def with_changes(self, **changes: Any) -> BusParams:
         """A copy with some fields replaced (validated like the constructor)."""
         return replace(self, **changes)
+
+
+#: The :class:`BusParams` fields' ranges (SI units; ``N`` an int in [2, 1000]).
+PARAM_RANGES: dict[str, Spec] = field_specs(BusParams)

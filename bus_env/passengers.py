@@ -86,7 +86,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from lexbus.bus_env.config import Real, check_ranges
+from lexbus.bus_env.checks import Checked
+from lexbus.bus_env.config import PROBABILITY, Integer, Pair, Real, Spec, field_specs, spec_field
 from lexbus.bus_env.params import BusParams
 
 __all__ = ["PassengerConfig", "PassengerPopulation", "PassengerReport"]
@@ -95,32 +96,20 @@ _BALANCED, _SWING, _RECOVER = 0, 1, 2
 _INF = math.inf
 _DEFAULT_PARAMS = BusParams()
 
-# ranges whose lower bound may be 0 (all others must be > 0)
-_ZERO_OK = {"reaction_delay_range", "max_lean_range", "handle_accel_range"}
 
-#: Physically meaningful ranges of the :class:`PassengerConfig` fields (both ends of a
-#: ``*_range``); ``count`` is an int in [0, 1000].
-PASSENGER_RANGES: dict[str, Real] = {
-    "com_height_range": Real(0.1, 3.0, "m"),
-    "foot_half_length_range": Real(0.01, 0.5, "m"),
-    "reaction_delay_range": Real(0.0, 2.0, "s"),
-    "max_lean_range": Real(0.0, 1.0, "m"),
-    "lean_rate_range": Real(1e-3, 10.0, "m/s"),
-    "cop_lag_range": Real(1e-3, 1.0, "s"),
-    "handle_accel_range": Real(0.0, 20.0, "m/s^2"),
-    "step_reach_range": Real(0.01, 3.0, "m"),
-    "swing_time": Real(0.01, 5.0, "s"),
-    "step_duration_range": Real(0.01, 10.0, "s"),
-    "feedback_gain": Real(0.01, 100.0),
-    "substep": Real(1e-4, 0.1, "s"),
-    "quiescence_tol": Real(1e-12, 0.01, "m"),
-}
-_MAX_COUNT = 1000
+def _range(lo: float, hi: float, unit: str) -> Pair:
+    """A ``(low, high)`` field of :class:`PassengerConfig`: both ends in [lo, hi] ``unit``."""
+    return Pair(Real(lo, hi, unit), single=False)
 
 
 @dataclass(frozen=True)
-class PassengerConfig:
+class PassengerConfig(Checked):
     """Population of standing passengers; every ``*_range`` is a uniform ``(low, high)`` (SI).
+
+    Every field carries its physically meaningful range (both ends of a ``*_range``; ``count``
+    an int in [0, 1000]), checked when an instance is made
+    (:class:`~lexbus.bus_env.checks.Checked`; Python numbers only), and ``swing_time`` must be
+    shorter than ``step_duration_range``'s low end.
 
     Attributes:
         count: number of standing passengers simulated (-). 20 is a busy 12 m bus at rush hour's
@@ -161,62 +150,25 @@ class PassengerConfig:
             physically nothing against supports of ~0.1 m.
     """
 
-    count: int = 20
-    handle_share: float = 0.5
-    com_height_range: tuple[float, float] = (0.90, 1.10)
-    foot_half_length_range: tuple[float, float] = (0.11, 0.13)
-    reaction_delay_range: tuple[float, float] = (0.10, 0.20)
-    max_lean_range: tuple[float, float] = (0.04, 0.12)
-    lean_rate_range: tuple[float, float] = (0.20, 0.40)
-    cop_lag_range: tuple[float, float] = (0.03, 0.06)
-    handle_accel_range: tuple[float, float] = (1.0, 2.0)
-    step_reach_range: tuple[float, float] = (0.5, 0.8)
-    swing_time: float = 0.3
-    step_duration_range: tuple[float, float] = (0.8, 1.2)
-    feedback_gain: float = 2.0
-    substep: float = 0.01
-    quiescence_tol: float = 1e-6
+    count: int = spec_field(20, Integer(0, 1000))
+    handle_share: float = spec_field(0.5, PROBABILITY)
+    com_height_range: tuple[float, float] = spec_field((0.90, 1.10), _range(0.1, 3.0, "m"))
+    foot_half_length_range: tuple[float, float] = spec_field((0.11, 0.13), _range(0.01, 0.5, "m"))
+    reaction_delay_range: tuple[float, float] = spec_field((0.10, 0.20), _range(0.0, 2.0, "s"))
+    max_lean_range: tuple[float, float] = spec_field((0.04, 0.12), _range(0.0, 1.0, "m"))
+    lean_rate_range: tuple[float, float] = spec_field((0.20, 0.40), _range(1e-3, 10.0, "m/s"))
+    cop_lag_range: tuple[float, float] = spec_field((0.03, 0.06), _range(1e-3, 1.0, "s"))
+    handle_accel_range: tuple[float, float] = spec_field((1.0, 2.0), _range(0.0, 20.0, "m/s^2"))
+    step_reach_range: tuple[float, float] = spec_field((0.5, 0.8), _range(0.01, 3.0, "m"))
+    swing_time: float = spec_field(0.3, Real(0.01, 5.0, "s"))
+    step_duration_range: tuple[float, float] = spec_field((0.8, 1.2), _range(0.01, 10.0, "s"))
+    feedback_gain: float = spec_field(2.0, Real(0.01, 100.0))
+    substep: float = spec_field(0.01, Real(1e-4, 0.1, "s"))
+    quiescence_tol: float = spec_field(1e-6, Real(1e-12, 0.01, "m"))
+    numpy_numbers = False
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            name = f.name
-            value = getattr(self, name)
-            if name == "count":
-                if not isinstance(value, int) or isinstance(value, bool) or value < 0 \
-                        or value > _MAX_COUNT:
-                    raise ValueError(f"PassengerConfig.count must be an int in "
-                                     f"[0, {_MAX_COUNT}], got {value!r}")
-                continue
-            if name.endswith("_range"):
-                if not isinstance(value, (tuple, list)) or len(value) != 2:
-                    raise ValueError(f"PassengerConfig.{name} must be a (low, high) pair, "
-                                     f"got {value!r}")
-                lo, hi = value
-                for v in (lo, hi):
-                    if (not isinstance(v, (int, float)) or isinstance(v, bool)
-                            or not math.isfinite(v)):
-                        raise ValueError(f"PassengerConfig.{name} must hold finite numbers, "
-                                         f"got {value!r}")
-                if lo > hi:
-                    raise ValueError(f"PassengerConfig.{name} must have low <= high, "
-                                     f"got {value!r}")
-                if lo < 0 or (lo == 0 and name not in _ZERO_OK):
-                    bound = ">= 0" if name in _ZERO_OK else "> 0"
-                    raise ValueError(f"PassengerConfig.{name} must be {bound}, got {value!r}")
-                continue
-            if not isinstance(value, (int, float)) or isinstance(value, bool) \
-                    or not math.isfinite(value):
-                raise ValueError(f"PassengerConfig.{name} must be a finite number, "
-                                 f"got {value!r}")
-            if name == "handle_share":
-                if not 0.0 <= value <= 1.0:
-                    raise ValueError(f"PassengerConfig.handle_share must be in [0, 1], "
-                                     f"got {value!r}")
-            elif value <= 0:
-                raise ValueError(f"PassengerConfig.{name} must be > 0, got {value!r}")
-        check_ranges(self, PASSENGER_RANGES)
-        if self.substep > 0.1:
-            raise ValueError(f"PassengerConfig.substep must be <= 0.1 s, got {self.substep!r}")
+        super().__post_init__()
         if self.swing_time >= self.step_duration_range[0]:
             raise ValueError(
                 f"PassengerConfig.swing_time ({self.swing_time}) must be shorter than "
@@ -252,6 +204,9 @@ class PassengerConfig:
 
 
 _DEFAULT_CONFIG = PassengerConfig()
+
+#: The :class:`PassengerConfig` fields' ranges (both ends of a ``*_range``).
+PASSENGER_RANGES: dict[str, Spec] = field_specs(PassengerConfig)
 
 
 class PassengerReport(NamedTuple):

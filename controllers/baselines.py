@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from lexbus.bus_env.checks import require_finite
+from lexbus.bus_env.checks import NONNEGATIVE, POSITIVE, Checked, spec_field
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers.policy import SB3Policy
 
@@ -88,28 +88,24 @@ def _front(field: Any) -> tuple[float, float, float, bool] | None:
 
 
 @dataclass(frozen=True)
-class IDMParameters:
+class IDMParameters(Checked):
     """IDM parameters for a city bus (Treiber & Kesting's urban-bus values, rounded).
 
     Attributes:
-        max_accel: IDM's a (m/s^2), the comfortable acceleration.
+        max_accel: IDM's a (m/s^2, > 0), the comfortable acceleration.
         comfort_decel: IDM's b (m/s^2, > 0), the comfortable deceleration; default a_c.
-        jam_distance: s0 (m), the standstill gap to a vehicle or an obstacle.
-        stop_line_distance: s0 (m) in front of a stop line.
-        time_headway: T (s).
-        delta: the acceleration exponent.
+        jam_distance: s0 (m, >= 0), the standstill gap to a vehicle or an obstacle.
+        stop_line_distance: s0 (m, >= 0) in front of a stop line.
+        time_headway: T (s, > 0).
+        delta: the acceleration exponent (> 0).
     """
 
-    max_accel: float = 1.0
-    comfort_decel: float = 1.23
-    jam_distance: float = 2.0
-    stop_line_distance: float = 0.5
-    time_headway: float = 1.5
-    delta: float = 4.0
-
-    def __post_init__(self) -> None:
-        require_finite(self, ("max_accel", "comfort_decel", "time_headway", "delta"))
-        require_finite(self, ("jam_distance", "stop_line_distance"), strict=False)
+    max_accel: float = spec_field(1.0, POSITIVE)
+    comfort_decel: float = spec_field(1.23, POSITIVE)
+    jam_distance: float = spec_field(2.0, NONNEGATIVE)
+    stop_line_distance: float = spec_field(0.5, NONNEGATIVE)
+    time_headway: float = spec_field(1.5, POSITIVE)
+    delta: float = spec_field(4.0, POSITIVE)
 
 
 class IDMPolicy(AccelerationTracker):
@@ -160,7 +156,7 @@ class IDMPolicy(AccelerationTracker):
 
 
 @dataclass(frozen=True)
-class TTCParameters:
+class TTCParameters(Checked):
     """Cruise control, stop-line braking and a two-stage emergency brake.
 
     Attributes:
@@ -176,19 +172,17 @@ class TTCParameters:
             once stopped: at standstill the TTC is infinite).
     """
 
-    cruise_gain: float = 0.5
-    cruise_accel: float = 1.0
-    stop_trigger: float = 1.0
-    stop_margin: float = 0.5
-    warning_ttc: float = 3.0
-    warning_decel: float = 3.7
-    emergency_ttc: float = 1.5
-    min_gap: float = 2.0
+    cruise_gain: float = spec_field(0.5, POSITIVE)
+    cruise_accel: float = spec_field(1.0, POSITIVE)
+    stop_trigger: float = spec_field(1.0, POSITIVE)
+    stop_margin: float = spec_field(0.5, NONNEGATIVE)
+    warning_ttc: float = spec_field(3.0, POSITIVE)
+    warning_decel: float = spec_field(3.7, POSITIVE)
+    emergency_ttc: float = spec_field(1.5, POSITIVE)
+    min_gap: float = spec_field(2.0, POSITIVE)
 
     def __post_init__(self) -> None:
-        require_finite(self, ("cruise_gain", "cruise_accel", "stop_trigger", "warning_ttc",
-                              "warning_decel", "emergency_ttc", "min_gap"))
-        require_finite(self, ("stop_margin",), strict=False)
+        super().__post_init__()
         if self.emergency_ttc > self.warning_ttc:
             raise ValueError("TTCParameters.emergency_ttc must be <= warning_ttc")
 

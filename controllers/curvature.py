@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from lexbus.bus_env.checks import require_finite
+from lexbus.bus_env.checks import NONNEGATIVE, POSITIVE, Checked, spec_field
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers.plan import Plan
 
@@ -61,7 +61,7 @@ FIELD_PATTERN = re.compile(r"^curvature_(\d+(?:\.\d+)?)m$")
 
 
 @dataclass(frozen=True)
-class CurveSettings:
+class CurveSettings(Checked):
     """How curvature becomes speed limits (dimensionless ratios of the comfort limit a_c).
 
     Attributes:
@@ -69,16 +69,14 @@ class CurveSettings:
         relax_ratio: the bound never asks for more braking than a ramp to relax_ratio * a_c.
         advisory_ratio: deceleration of the desired-speed reduction, advisory_ratio * a_c.
         reach_margin: metres added to the reachable distance (float slack of v <= v_max).
+
+    The ratios are > 0, the margin >= 0.
     """
 
-    lateral_ratio: float = 0.8
-    relax_ratio: float = 0.8
-    advisory_ratio: float = 0.5
-    reach_margin: float = 0.5
-
-    def __post_init__(self) -> None:
-        require_finite(self, ("lateral_ratio", "relax_ratio", "advisory_ratio"))
-        require_finite(self, ("reach_margin",), strict=False)
+    lateral_ratio: float = spec_field(0.8, POSITIVE)
+    relax_ratio: float = spec_field(0.8, POSITIVE)
+    advisory_ratio: float = spec_field(0.5, POSITIVE)
+    reach_margin: float = spec_field(0.5, NONNEGATIVE)
 
 
 def _read_only(a: np.ndarray) -> np.ndarray:

@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from lexbus.argtypes import finite_float, positive_float, positive_int, seed, writable_dir
-from lexbus.bus_env.checks import require_finite
+from lexbus.bus_env.checks import NONNEGATIVE, POSITIVE, Checked, spec_field
 from lexbus.bus_env.params import BusParams
 from lexbus.bus_env.passengers import PassengerConfig, PassengerPopulation
 from lexbus.evaluation.plotting import save_figure
@@ -65,7 +65,7 @@ _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 
 
 
 @dataclass(frozen=True)
-class StudySettings:
+class StudySettings(Checked):
     """What the study simulates (SI units).
 
     Attributes:
@@ -80,19 +80,18 @@ class StudySettings:
         sensitivity_distance: obstacle distance (m) of the sensitivity analysis.
     """
 
-    speed: float = 11.11
+    speed: float = spec_field(11.11, POSITIVE)
     distances: tuple[float, ...] = (20.0, 25.0, 30.0, 35.0, 40.0, 50.0, 60.0)
     populations: int = 30
     count: int = 20
-    settle: float = 2.0
-    after: float = 3.0
-    ramp_jerk: float = 2.0
+    settle: float = spec_field(2.0, NONNEGATIVE)
+    after: float = spec_field(3.0, NONNEGATIVE)
+    ramp_jerk: float = spec_field(2.0, POSITIVE)
     seed: int = 0
-    sensitivity_distance: float = 30.0
+    sensitivity_distance: float = spec_field(30.0, POSITIVE)
 
     def __post_init__(self) -> None:
-        require_finite(self, ("speed", "ramp_jerk", "sensitivity_distance"))
-        require_finite(self, ("settle", "after"), strict=False)
+        super().__post_init__()
         if not self.distances or any(not (math.isfinite(d) and d > 0) for d in self.distances):
             raise ValueError(f"StudySettings.distances must be positive, got {self.distances}")
         if self.populations < 2 or self.count < 1:

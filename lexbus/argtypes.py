@@ -19,6 +19,7 @@ import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TypeVar
 
 __all__ = [
     "bounded_int",
@@ -34,22 +35,36 @@ __all__ = [
     "writable_file",
 ]
 
+_Number = TypeVar("_Number", int, float)
+
+
+def _ranged(what: str, convert: Callable[[str], _Number], low: _Number | None,
+            high: _Number | None, *, low_open: bool = False, show: str = "",
+            span: str) -> Callable[[str], _Number]:
+    """A parser of ``convert(text)`` in [low, high] (``(low, high]`` with ``low_open``; None:
+    no bound at that end), the type's name the last word of ``what`` (``"an integer"``).
+
+    ``convert`` raises ``ValueError`` for a text that is not ``what`` (reported so); a value
+    outside the range is reported as ``format(value, show)`` and ``span``."""
+
+    def parse(text: str) -> _Number:
+        try:
+            value = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if ((low is not None and (value < low or (low_open and value == low)))
+                or (high is not None and value > high)):
+            raise argparse.ArgumentTypeError(f"{format(value, show)} is outside {span}")
+        return value
+
+    parse.__name__ = what.split()[-1]
+    return parse
+
 
 def bounded_int(low: int | None = None, high: int | None = None) -> Callable[[str], int]:
     """An integer in [low, high] (either end open when None)."""
     span = f"[{'-inf' if low is None else low}, {'inf' if high is None else high}]"
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if (low is not None and value < low) or (high is not None and value > high):
-            raise argparse.ArgumentTypeError(f"{value} is outside {span}")
-        return value
-
-    parse.__name__ = "integer"
-    return parse
+    return _ranged("an integer", int, low, high, span=span)
 
 
 positive_int = bounded_int(1)
@@ -58,24 +73,18 @@ nonnegative_int = bounded_int(0)
 seed = bounded_int(0, 2**63 - 1)
 
 
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not finite")
+    return value
+
+
 def finite_float(low: float = -math.inf, high: float = math.inf,
                  *, low_open: bool = False) -> Callable[[str], float]:
     """A finite float in [low, high] (``(low, high]`` with ``low_open``)."""
     span = f"{'(' if low_open else '['}{low:g}, {high:g}]"
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"{text!r} is not finite")
-        if value < low or value > high or (low_open and value == low):
-            raise argparse.ArgumentTypeError(f"{value:g} is outside {span}")
-        return value
-
-    parse.__name__ = "number"
-    return parse
+    return _ranged("a number", _finite, low, high, low_open=low_open, show="g", span=span)
 
 
 positive_float = finite_float(0.0, low_open=True)

@@ -149,3 +149,55 @@ def test_each_env_adds_only_its_own_keys() -> None:
     with pytest.raises(ValueError, match="unknown config key 'route_length'"):
         BusTrafficEnv(config={"route_length": 300.0})
     assert issubclass(TrafficSpawn, c.Section)
+
+
+# ------------------------------------------------------------------ parameter dataclasses
+def test_specs_label_their_messages_with_the_key_function() -> None:
+    def label(name: str) -> str:
+        return f"Thing.{name}"
+
+    with pytest.raises(ValueError, match=r"^Thing.dt must be in \(0, 1\] s, got 2"):
+        DT.check("dt", 2, label)
+    with pytest.raises(ValueError, match=r"^Thing.n must be an int in \[1, 3\], got 5"):
+        c.Integer(1, 3).check("n", 5, label)
+    pair = c.Pair(c.Real(0.0, 2.0, "m"), single=False)
+    with pytest.raises(ValueError, match=r"^Thing.r\[1\] must be in \[0, 2\] m, got 3"):
+        pair.check("r", (1.0, 3.0), label)
+    with pytest.raises(ValueError, match=r"^Thing.r must be a \[low, high\] pair"):
+        pair.check("r", 1.0, label)  # not single: one number is not a pair
+    assert pair.check("r", [0, 1], label) == (0.0, 1.0)
+    with pytest.raises(ValueError, match=r"^Thing.o must be a bool"):
+        c.Optional(c.Flag()).check("o", 1, label)
+
+
+def test_field_specs_and_checked_fields() -> None:
+    specs = c.field_specs(ObstacleSpawn)
+    assert list(specs) == [f for f in ObstacleSpawn.__dataclass_fields__]
+    rows = c.checked_fields(ObstacleSpawn(), "obstacles.")
+    assert [(name, spec) for name, spec, _ in rows] == list(specs.items())
+    assert dict((name, v) for name, _, v in rows)["distance"] == (20.0, 90.0)
+
+
+def test_parameter_dataclasses_carry_their_ranges() -> None:
+    from lexbus.bus_env.dynamics import ACTUATOR_RANGES, LIMIT_RANGES, PhysicalLimits
+    from lexbus.bus_env.params import PARAM_RANGES
+    from lexbus.bus_env.passengers import PASSENGER_RANGES, PassengerConfig
+
+    assert PARAM_RANGES["mass"] == c.Real(100.0, 1e6, "kg")
+    assert PARAM_RANGES["N"] == c.Integer(2, 1000)
+    assert LIMIT_RANGES["standstill_speed"] == c.Real(1e-6, 0.1, "m/s")
+    assert set(ACTUATOR_RANGES) == {"delay", "offset", "noise_std"}
+    assert PASSENGER_RANGES["max_lean_range"] == c.Pair(c.Real(0.0, 1.0, "m"), single=False)
+    with pytest.raises(ValueError, match=r"^BusParams.mass must be in \[100, 1e\+06\] kg"):
+        BusParams(mass=0.0)
+    with pytest.raises(ValueError, match=r"^PhysicalLimits.top_speed must be in \[0.1, 50\]"):
+        PhysicalLimits(top_speed=60.0)
+    with pytest.raises(ValueError, match=r"^PassengerConfig.com_height_range\[1\] must be"):
+        PassengerConfig(com_height_range=(1.0, 4.0))
+    with pytest.raises(ValueError, match="PassengerConfig.com_height_range must be a"):
+        PassengerConfig(com_height_range=1.0)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="PhysicalLimits.max_jerk must be in"):
+        PhysicalLimits(max_jerk=10**400)  # beyond the floats: a ValueError too
+    # both ends of a pair, an int or a float: stored as given
+    assert PassengerConfig(com_height_range=[1, 2]).com_height_range == [1, 2]  # type: ignore
+    assert BusParams(mass=20000).mass == 20000 and isinstance(BusParams(mass=20000).mass, int)
