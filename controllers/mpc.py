@@ -4,15 +4,22 @@ Each policy is a hierarchy of :class:`lexbus.controllers.lexqp.LexQP` levels ove
 u = (a_1, ..., a_{K-1}) of the acceleration parameterisation (15)/(16)
 (:mod:`lexbus.controllers.motion`):
 
-=============== ================================================ ==============================
-policy          hard constraints (besides (5), (6))              levels, highest first
-=============== ================================================ ==============================
-``comfort``     |a_k| <= a_c (4), x_k <= x_obs (7)               v_1 .. v_N  (3)
-``at_all_cost`` x_k <= x_obs (9)                                 sum s^2, v_1 .. v_N  (8)
-``strict``      |a_k| <= a_max                                   sum w^2, sum s^2, v_1 .. v_N (10)
+=============== ==================================== ==========================================
+policy          hard constraints (besides (5), (6))  levels, highest first
+=============== ==================================== ==========================================
+``comfort``     |a_k| <= a_c (4), x_k <= x_obs (7)   [cjerk], v_1 .. v_N  (3)
+``at_all_cost`` x_k <= x_obs (9)                     [passenger], sum s^2, [cjerk], v_1 .. v_N
+                                                     (8)
+``strict``      |a_k| <= a_max                       sum w^2, [passenger], sum s^2, [cjerk],
+                                                     v_1 .. v_N  (10)
 ``by_kind``     ``at_all_cost`` for people, ``strict`` for objects (Sec. IV leaves both to the
                 operator)
-=============== ================================================ ==============================
+=============== ==================================== ==========================================
+
+The levels in brackets are ours, not the paper's, and only present when asked for
+(``passenger_accel``, ``comfort_jerk``: "Beyond the paper: passenger levels" below); by default
+the hierarchies are exactly the paper's. The level names of :attr:`Plan.levels` are
+``collision`` (sum w^2), ``passenger``, ``comfort`` (sum s^2), ``cjerk`` and ``v1`` .. ``vN``.
 
 Each speed level (v_k - v_des)^2 is its own level, as the paper writes it, not a weighted sum.
 
@@ -28,6 +35,42 @@ ramped to 0 over the next interval, v_k + T_{k+1} a_k / 2 (for k = N, a_N = 0: t
 level): once met, the next level's best a_{k+1} is 0, so the speed settles on v_des in two
 intervals without ringing. The structure of the levels is unchanged (level k still depends on
 a_0..a_k only). ``plan()`` defaults to the paper's levels, which the reference plans check.
+
+Beyond the paper: passenger levels (ours, not the paper's; off by default). The paper protects
+standing passengers with |a| <= a_c, but in our passenger model (:mod:`lexbus.bus_env.passengers`)
+a passenger's balance capacity depends on how fast the acceleration arrives: a passenger who
+has leaned into it holds ~1.96 m/s^2 after a slow ramp, upright only ~1.18 m/s^2, and leaning
+lags the acceleration (a reaction delay, a bounded lean rate), so a fast onset is met upright.
+The falls of the strict LexMPC come almost all from braking beyond a_c in emergencies (README,
+"Why passengers fall", cause ``braking_above_a_c``), where (10) only asks for the least squared
+excess over a_c: how hard and how abruptly it brakes within a_max is otherwise free. Two
+optional soft levels shape that braking:
+
+* ``passenger_accel`` = a_p (m/s^2) adds level ``passenger`` right below ``collision`` and above
+  ``comfort``, in the policies ``strict`` and ``at_all_cost`` (hence ``by_kind``)::
+
+      min  sum_{k=1}^{K-1} max(0, -a_k - a_p)^2        (rows a_k, bounds [-a_p, +inf))
+
+  Braking beyond a_p (1.8 m/s^2 in the benchmark row ``lexmpc-passenger``: what a leaning
+  passenger holds) is kept as small as the collision level allows before the comfort level
+  trades it against time above a_c. In ``strict`` an a_p >= a_max leaves it always met; the
+  ``comfort`` policy has no such level, its hard |a_k| <= a_c already bounds the braking.
+* ``comfort_jerk`` = j_c (m/s^3) adds level ``cjerk`` right below ``comfort`` (first in the
+  ``comfort`` policy, which has no slack level; above the speed levels in every policy)::
+
+      min  sum_{k=0}^{K-1} max(0, |a_{k+1} - a_k| - j_c T_k)^2     (rows a_{k+1} - a_k)
+
+  with a_0 the measured acceleration and a_K = 0: the excess of each interval's jerk over j_c,
+  times the interval's length T_k, so that leaning can follow the onset of the braking and its
+  release. It is not the hard jerk bound ``max_jerk`` (the env's physical limit, hard rows).
+
+Both are soft objectives, not limits: a state that needs more (an emergency) still gets it,
+with the excess only as small as the levels above allow. Both sit below ``collision`` (in
+``at_all_cost`` the obstacle is hard), so the collision level's value, the plan's safety, is
+that of the plain policy (lexicographic priority): they only choose among its collision-optimal
+plans, at some cost in speed (the speed
+levels come last). With both None (the default) the hierarchies, and the plans, are the paper's.
+
 Hard constraints everywhere: 0 <= v_{k/2} <= v_max for k = 1..2K-1 (5), v_K = 0 (6), a_K = 0 (6,
 eliminated). When a hard set is infeasible (an obstacle closer than any admissible stop, an
 initial deceleration the bound cannot absorb), the solver returns the least-violating plan and
@@ -70,6 +113,12 @@ POLICIES = ("strict", "at_all_cost", "comfort", "by_kind")
 #: ``"boundary"``: the paper's speed levels (v_k - v_des)^2 (3); ``"settling"``:
 #: (v_k + T_{k+1} a_k / 2 - v_des)^2, see the module docstring.
 SPEED_LEVELS = ("boundary", "settling")
+#: The passenger levels of the benchmark row ``lexmpc-passenger`` and of the residual agent's
+#: teacher (ours; module docstring): braking beyond 1.8 m/s^2, jerk beyond 1 m/s^3. Chosen on
+#: the validation seeds of the benchmark suites (docs/performance.md, "Passenger levels").
+PASSENGER_LEVELS: dict[str, float] = {"passenger_accel": 1.8, "comfort_jerk": 1.0}
+#: The names of the levels that are not speed levels, highest first (module docstring's table).
+_SLACK_LEVELS = ("collision", "passenger", "comfort", "cjerk")
 
 
 class _Formulation:
@@ -84,6 +133,8 @@ class _Formulation:
         max_jerk: float | None,
         settings: LexSettings,
         speed_levels: str = "boundary",
+        passenger_accel: float | None = None,
+        comfort_jerk: float | None = None,
     ) -> None:
         self.policy = policy
         self.params = params
@@ -136,11 +187,21 @@ class _Formulation:
         self.max_jerk = max_jerk
         self.X_const = (Xv[1:], Xa[1:])
         self.V_const = (Vv[1:], Va[1:])
+        # The levels, highest first (module docstring's table; "passenger" and "cjerk" only
+        # when asked for).
         levels: list[Level] = []
         if policy == "strict":
             levels.append(Level("collision", X[1:], "inequality"))
+        if passenger_accel is not None and policy in ("strict", "at_all_cost"):
+            levels.append(Level("passenger", Aq[1:K], "inequality"))
+            self._passenger_bounds = (np.full(n, -passenger_accel), np.full(n, math.inf))
         if policy in ("strict", "at_all_cost"):
             levels.append(Level("comfort", Aq[1:K], "inequality"))
+        if comfort_jerk is not None:
+            # a_{k+1} - a_k, k = 0..K-1, within +-j_c T_k (a_0's part is the constant)
+            levels.append(Level("cjerk", Aq[1:] - Aq[:-1], "inequality"))
+            self._cjerk_bound = comfort_jerk * m.intervals
+            self._cjerk_const_a = Aa[1:] - Aa[:-1]
         for k in range(1, K + 1):
             row = V[k : k + 1]
             if speed_levels == "settling" and k < K:
@@ -150,7 +211,7 @@ class _Formulation:
             levels.append(Level(f"v{k}", row, "equality"))
         self.levels = levels
         self._speed_index = {lv.name: int(lv.name[1:]) for lv in levels
-                             if lv.name not in ("collision", "comfort")}
+                             if lv.name not in _SLACK_LEVELS}
         self._comfort_bound = np.full(n, params.comfort_accel)
         self.solver = LexQP(
             n, eq_matrix=self.eq_row, ineq_matrix=C, levels=levels, settings=settings
@@ -186,6 +247,11 @@ class _Formulation:
         for level in self.levels:
             if level.name == "collision":
                 data.append((np.full(K, -math.inf), x_obs - xc))
+            elif level.name == "passenger":
+                data.append(self._passenger_bounds)
+            elif level.name == "cjerk":
+                jc = self._cjerk_const_a * a0
+                data.append((-self._cjerk_bound - jc, self._cjerk_bound - jc))
             elif level.name == "comfort":
                 if comfort_bound is None:
                     data.append((-self._comfort_bound, self._comfort_bound))
@@ -224,6 +290,20 @@ class _Formulation:
             {lv.name: lv.value for lv in sol.levels})
 
 
+def _positive_or_none(name: str, value: Any, unit: str) -> float | None:
+    """``value`` as a float if it is a finite number > 0, None if None; else ValueError."""
+    if value is None:
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
+                                                                    np.floating)):
+        raise ValueError(f"{name} must be a positive number ({unit}) or None, "
+                         f"got {value!r}")
+    x = float(value)
+    if not (math.isfinite(x) and x > 0.0):
+        raise ValueError(f"{name} must be finite and > 0 ({unit}), got {value!r}")
+    return x
+
+
 def plan_status(sol: LexSolution, tolerance: float) -> str:
     """The plan's status: ``"infeasible"`` only for hard violations above ``tolerance``."""
     if sol.status == "infeasible" and np.max(sol.hard_violation, initial=0.0) <= tolerance:
@@ -253,6 +333,17 @@ class LexMPC(ClosedLoopMPC):
             a dict or a ``(delay, offset)`` pair.
         speed_levels: ``"boundary"`` (the paper's (3), default) or ``"settling"`` (levels on
             v_k + T_{k+1} a_k / 2, no acceleration ringing in closed loop; module docstring).
+        passenger_accel: a_p (m/s^2, finite, > 0), or None (default, the paper's levels): adds
+            the soft level ``passenger`` (braking beyond a_p) right below ``collision`` in the
+            policies ``strict`` and ``at_all_cost`` (so also ``by_kind``; ``comfort`` has none).
+            Ours, not the paper's (module docstring, "Beyond the paper: passenger levels").
+        comfort_jerk: j_c (m/s^3, finite, > 0), or None (default): adds the soft level
+            ``cjerk`` (each interval's jerk beyond +-j_c) right below ``comfort``, above the
+            speed levels, in every policy. Ours, not the paper's.
+
+    Raises:
+        ValueError: an unknown ``policy`` or ``speed_levels``, a ``passenger_accel`` or
+            ``comfort_jerk`` that is not a finite positive number.
     """
 
     def __init__(
@@ -268,6 +359,8 @@ class LexMPC(ClosedLoopMPC):
         settings: LexSettings | None = None,
         compensation: Any = "auto",
         speed_levels: str = "boundary",
+        passenger_accel: float | None = None,
+        comfort_jerk: float | None = None,
     ) -> None:
         if policy not in POLICIES:
             raise ValueError(f"unknown policy {policy!r}; choose from {POLICIES}")
@@ -275,6 +368,9 @@ class LexMPC(ClosedLoopMPC):
             raise ValueError(f"unknown speed_levels {speed_levels!r}; choose from "
                              f"{SPEED_LEVELS}")
         self.speed_levels = speed_levels
+        #: a_p (m/s^2) of the ``passenger`` level and j_c (m/s^3) of the ``cjerk`` level, or None
+        self.passenger_accel = _positive_or_none("passenger_accel", passenger_accel, "m/s^2")
+        self.comfort_jerk = _positive_or_none("comfort_jerk", comfort_jerk, "m/s^3")
         self.policy = policy
         self.params = params or BusParams()
         self.settings = settings or LexSettings()
@@ -283,7 +379,8 @@ class LexMPC(ClosedLoopMPC):
                                compensation)
 
     _env_hint = "LexMPC(policy, env=env)"
-    #: Formulations kept (an LRU cache keyed by policy and grid, i.e. the first interval):
+    #: Formulations kept (an LRU cache keyed by policy, grid, i.e. the first interval, and the
+    #: levels' options):
     #: each holds its matrices, its DAQP models and the exact path's structures (~100 kB);
     #: a closed loop visits 1 / dt first intervals per policy, so 64 covers dt >= 0.05 s
     #: with both of by_kind's policies.
@@ -302,14 +399,15 @@ class LexMPC(ClosedLoopMPC):
     def _formulation(self, policy: str, intervals: np.ndarray) -> _Formulation:
         # intervals come from interval_grid: all T after the first, so the count and the first
         # (rounded to 1e-9 s: from the float clock it varies in its last bits) identify them,
-        # a cheaper key than all 13 rounded intervals
+        # a cheaper key than all 13 rounded intervals; the levels' options complete it (constants
+        # of the instance, but a changed attribute must not reuse a formulation built before)
         key = (policy, intervals.size, round(float(intervals[0]), 9), self._accel_bounds,
-               self._max_jerk)
+               self._max_jerk, self.speed_levels, self.passenger_accel, self.comfort_jerk)
         f = self._formulations.get(key)
         if f is None:
             f = _Formulation(
                 policy, intervals, self.params, self._accel_bounds, self._max_jerk, self.settings,
-                self.speed_levels,
+                self.speed_levels, self.passenger_accel, self.comfort_jerk,
             )
             self._formulations[key] = f
             if len(self._formulations) > self.max_formulations:

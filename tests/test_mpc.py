@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from lexbus.bus_env.params import BusParams
@@ -33,9 +33,9 @@ def planners() -> dict[str, LexMPC]:
     return {p: LexMPC(p) for p in ("comfort", "at_all_cost", "strict", "by_kind")}
 
 
-def _check_hard_constraints(plan, params: BusParams, accel_limit: float | None) -> None:
+def _check_hard_constraints(plan, params: BusParams, accel_limit: float | None,
+                            tol: float = 1e-7) -> None:
     """Constraints every plan satisfies: (5), (6), and the policy's hard bound on |a|."""
-    tol = 1e-7
     assert np.all(np.isfinite(plan.accel))
     assert plan.accel[-1] == 0.0
     assert abs(plan.speed[-1]) <= tol
@@ -158,6 +158,7 @@ def test_lead_vehicle_worst_case_braking_cannot_surprise_the_plan() -> None:
     policy=st.sampled_from(["comfort", "at_all_cost", "strict"]),
     first=st.one_of(st.none(), st.floats(0.05, 1.0)),
 )
+@example(v0=0.0, a0=1e-6, vdes=0.0, obstacle=0.0, policy="comfort", first=None)
 def test_plans_are_finite_and_respect_hard_constraints_when_feasible(
         v0, a0, vdes, obstacle, policy, first, planners) -> None:
     plan = planners[policy].plan(v0, a0, vdes, obstacle, first_interval=first)
@@ -165,7 +166,9 @@ def test_plans_are_finite_and_respect_hard_constraints_when_feasible(
     assert np.all(np.isfinite(plan.accel)) and np.all(np.isfinite(plan.position))
     if plan.status == "optimal":
         limit = {"comfort": P.comfort_accel, "strict": P.safety_accel, "at_all_cost": None}[policy]
-        _check_hard_constraints(plan, P, limit)
+        # "optimal" promises the hard constraints up to the planner's feasibility tolerance
+        # (1e-6; e.g. comfort from v0=0, a0=1e-6, obstacle at 0 m plans v = -1.3e-7)
+        _check_hard_constraints(plan, P, limit, planners[policy].feasibility_tolerance)
         if policy != "strict" and obstacle is not None:
             assert np.all(plan.position[1:] <= obstacle + 1e-6)
     # the plan's arrays are its motion: (15) integrated from the accelerations
