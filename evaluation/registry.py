@@ -47,6 +47,12 @@ def _lexmpc(policy: str, speed_levels: str = "boundary") -> Callable[[Any], tupl
     return build
 
 
+def _lexmpc_passenger(env: Any) -> tuple[Any, Any]:
+    from lexbus.controllers.mpc import PASSENGER_LEVELS, LexMPC
+
+    return env, LexMPC("strict", env=env, speed_levels="settling", **PASSENGER_LEVELS)
+
+
 def _weighted(env: Any) -> tuple[Any, Any]:
     from lexbus.controllers.weighted import WeightedMPC
 
@@ -116,6 +122,10 @@ CONTROLLERS: dict[str, ControllerSpec] = {spec.name: spec for spec in (
     ControllerSpec("lexmpc-strict-settling",
                    "LexMPC (10) with settling speed levels (no acceleration ringing)",
                    _lexmpc("strict", "settling")),
+    ControllerSpec("lexmpc-passenger",
+                   "LexMPC (10), settling, with passenger levels: braking beyond 1.8 m/s^2 and "
+                   "jerk beyond 1 m/s^3 (ours)",
+                   _lexmpc_passenger),
     ControllerSpec("lexmpc-at-all-cost", "LexMPC, avoid collisions at all cost, LexP (8)",
                    _lexmpc("at_all_cost")),
     ControllerSpec("lexmpc-by-kind", "LexMPC, (8) for people, (10) for objects (Sec. IV)",
@@ -137,6 +147,12 @@ CONTROLLERS: dict[str, ControllerSpec] = {spec.name: spec for spec in (
                    _pretrained("imitation")),
     ControllerSpec("imitation+shield", "the imitation policy in the shield",
                    _pretrained("imitation-shield")),
+    ControllerSpec("agent", "the best shipped learned controller: LexMPC (10) settling plus a "
+                   "learned residual jerk (training/residual.py), in the shield",
+                   _pretrained("agent")),
+    ControllerSpec("agent-no-correction", "the agent with its learned correction switched off "
+                   "(= lexmpc-strict-settling in the shield)",
+                   _pretrained("agent-no-correction"), quick=False),
     ControllerSpec("lexmpc-uncompensated",
                    "LexMPC strict on the paper's actuator (0.2 s, 0.42 m/s^2), no compensation",
                    _strict_with(None), quick=False, env_config=PAPER_ACTUATOR),

@@ -315,7 +315,8 @@ def test_imitation_pipeline_end_to_end(tmp_path: Path) -> None:
 def test_pretrained_agents_load_and_act(name: str) -> None:
     agent = load_pretrained(name)
     env = agent.wrap(gym.make("lexbus:BusDecel-v0"))
-    assert (agent.shield_mode is not None) == name.endswith("shield")
+    shielded = name.endswith("shield") or name.startswith("agent")
+    assert (agent.shield_mode is not None) == shielded
     obs, _ = env.reset(seed=validation_seeds(2)[1])
     space = env.action_space
     for _ in range(30):

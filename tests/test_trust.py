@@ -97,7 +97,7 @@ def test_evaluate_cli_refuses_a_crafted_agent(crafted_run: tuple[Path, Path],
 @pytest.mark.parametrize("name", sorted(PRETRAINED))
 def test_shipped_agents_load_by_name_without_trust(name: str) -> None:
     assert load_agent(name).name == name
-    assert load_pretrained(name).spec["kind"] in ("sb3", "imitation")
+    assert load_pretrained(name).spec["kind"] in ("sb3", "imitation", "residual")
 
 
 def test_resume_from_a_crafted_checkpoint_is_refused(tmp_path: Path) -> None:

@@ -68,7 +68,11 @@ PRETRAINED: dict[str, tuple[str, str | None]] = {
     "ppo-shield": ("ppo-shield", None),
     "imitation": ("imitation", None),
     "imitation-shield": ("imitation", "project"),
+    "agent": ("agent", None),
+    "agent-no-correction": ("agent", None),
 }
+#: pretrained names that load their agent with the learned correction switched off
+NO_CORRECTION = frozenset({"agent-no-correction"})
 
 
 @dataclass
@@ -97,7 +101,11 @@ class LoadedAgent:
         return self.policy.predict(observation, state, episode_start, deterministic)
 
     def reset(self) -> None:
-        """Nothing to forget (the policies are stateless)."""
+        """Forget the episode: the residual agent's base MPC follows a plan; the other
+        policies are stateless."""
+        reset = getattr(self.policy, "reset", None)
+        if reset is not None:
+            reset()
 
     def wrap(self, env: Any) -> Any:
         """``env`` inside the agent's shield, or ``env`` itself for an unshielded agent.
@@ -109,11 +117,14 @@ class LoadedAgent:
         feature_map = getattr(self.policy, "feature_map", None)
         if fields is not None and feature_map is not None:
             self.policy.feature_map = feature_map.for_fields(fields)
-        if self.shield_mode is None:
-            return env
-        from lexbus.controllers.shield import MPCShield
+        if self.shield_mode is not None:
+            from lexbus.controllers.shield import MPCShield
 
-        return MPCShield(env, mode=self.shield_mode, config=dict(self.shield_config))
+            env = MPCShield(env, mode=self.shield_mode, config=dict(self.shield_config))
+        bind = getattr(self.policy, "bind", None)
+        if bind is not None:  # the residual agent's base MPC drives this env
+            bind(env)
+        return env
 
 
 def pretrained_dir() -> Path:
@@ -121,12 +132,20 @@ def pretrained_dir() -> Path:
     return Path(str(resources.files("lexbus.training") / "pretrained"))
 
 
-def _from_spec(spec_path: Path, name: str, shield_mode: Any = "keep") -> LoadedAgent:
+def _from_spec(spec_path: Path, name: str, shield_mode: Any = "keep",
+               correction: bool = True) -> LoadedAgent:
     from lexbus.training.agents import AgentPolicy
     from lexbus.training.features import FeatureConfig, FeatureMap
 
     spec = json.loads(spec_path.read_text())
     folder = spec_path.parent
+    shield = spec.get("shield") or {}
+    mode = shield.get("mode") if shield_mode == "keep" else shield_mode
+    if spec["kind"] == "residual":
+        from lexbus.training.residual import residual_policy_from_spec
+
+        return LoadedAgent(name, residual_policy_from_spec(spec, folder, correction), mode,
+                           dict(shield.get("config") or {}), spec)
     fmap = FeatureMap(FeatureConfig.from_dict(spec["feature_config"]))
     fast = None
     if spec["kind"] == "imitation":
@@ -147,8 +166,6 @@ def _from_spec(spec_path: Path, name: str, shield_mode: Any = "keep") -> LoadedA
                              norm["epsilon"], fast=fast)
     else:
         policy = AgentPolicy(model, fmap, fast=fast)
-    shield = spec.get("shield") or {}
-    mode = shield.get("mode") if shield_mode == "keep" else shield_mode
     return LoadedAgent(name, policy, mode, dict(shield.get("config") or {}), spec)
 
 
@@ -163,7 +180,8 @@ def load_pretrained(name: str) -> LoadedAgent:
     path = pretrained_dir() / f"{stem}.json"
     if not path.is_file():
         raise ValueError(f"pretrained agent {name!r} is missing ({path})")
-    return _from_spec(path, name, "keep" if mode is None else mode)
+    return _from_spec(path, name, "keep" if mode is None else mode,
+                      correction=name not in NO_CORRECTION)
 
 
 def load_agent(source: str | Path, *, trust: bool = False) -> LoadedAgent:
