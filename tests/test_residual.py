@@ -132,3 +132,13 @@ def test_shipped_agent_and_its_switched_off_twin() -> None:
     assert on.policy.correction and not off.policy.correction
     assert on.shield_mode == off.shield_mode == "project"
     assert on.spec["teacher"]["comfort_jerk"] > 0
+
+
+def test_correction_report_counts_every_decision_of_the_shipped_agent() -> None:
+    from lexbus.training.residual import correction_report
+
+    report = correction_report("agent", episodes=1, suites=("red-light",), progress=False)
+    assert set(report) == {"red-light", "all"}
+    stats = report["all"]
+    assert stats["decisions"] == report["red-light"]["decisions"] > 100
+    assert 0.0 <= stats["mean_abs_m_s3"] <= stats["max_abs_m_s3"] <= 20.0

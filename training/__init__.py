@@ -5,12 +5,14 @@ shield) and a small net imitating the strict LexMPC.
   (:mod:`lexbus.training.train`);
 - ``python -m lexbus.training.imitation`` trains the imitation net
   (:mod:`lexbus.training.imitation`);
+- ``python -m lexbus.training.residual`` trains the residual agent: LexMPC plus a learned,
+  guarded jerk correction (:mod:`lexbus.training.residual`);
 - ``python -m lexbus.training.evaluate`` compares an agent with ``LexMPC("strict")`` on the
   validation seeds (:mod:`lexbus.training.evaluate`);
 - :func:`load_pretrained` loads the agents shipped under ``training/pretrained/``.
 
 How the benchmark uses a loaded agent (rows ``sac``, ``sac+shield``, ``ppo+shield``,
-``imitation``, ``imitation+shield``)::
+``imitation``, ``imitation+shield``, ``agent``, ``agent-no-correction``)::
 
     agent = training.load_pretrained("sac-shield")
     env = agent.wrap(gym.make("lexbus:BusDecel-v0"))   # MPCShield(env, mode=agent.shield_mode,
@@ -21,7 +23,9 @@ How the benchmark uses a loaded agent (rows ``sac``, ``sac+shield``, ``ppo+shiel
 normalisation it was trained with); the shield is never inside the policy: a shielded agent has
 ``shield_mode`` "project" or "override" and must drive inside ``agent.wrap(env)``, an unshielded
 one has ``shield_mode`` None (``wrap`` returns the env unchanged). ``imitation-shield`` is the
-imitation policy with ``shield_mode="project"``.
+imitation policy with ``shield_mode="project"``. ``agent`` is the residual agent (its base MPC
+is built on the env ``wrap`` returns); ``agent-no-correction`` the same with its learned
+correction switched off.
 
 Untrusted files. An SB3 agent file (``.zip``) and a ``vecnormalize.pkl`` / replay buffer are
 *pickles*: loading one runs whatever code it holds. The shipped agents load by name
@@ -170,8 +174,9 @@ def _from_spec(spec_path: Path, name: str, shield_mode: Any = "keep",
 
 
 def load_pretrained(name: str) -> LoadedAgent:
-    """A shipped agent: ``sac``, ``sac-shield``, ``ppo-shield``, ``imitation`` or
-    ``imitation-shield`` (see the module docstring for how to drive it). Its files are part of
+    """A shipped agent: ``sac``, ``sac-shield``, ``ppo-shield``, ``imitation``,
+    ``imitation-shield``, ``agent`` or ``agent-no-correction`` (see the module docstring for how
+    to drive it). Its files are part of
     the installed package, so no ``trust`` is asked for. Its ``policy`` acts from raw
     observations; the ``.zip``'s own network expects ``BusFeatures`` (module docstring)."""
     if name not in PRETRAINED:

@@ -1,7 +1,7 @@
 """A residual policy over LexMPC: the MPC's jerk plus a bounded learned correction.
 
-    python -m lexbus.training.residual --out runs/residual
     python -m lexbus.training.residual --config training/pretrained/agent-train.yaml --out runs/r
+    python -m lexbus.training.residual --report     # the shipped agent's corrections, test seeds
 
 Policy. For an observation o, the base controller ``LexMPC("strict", speed_levels="settling")``
 (the benchmark row ``lexmpc-strict-settling``) proposes the normalised jerk b(o); a small MLP
@@ -45,6 +45,8 @@ from typing import Any
 
 import numpy as np
 
+from lexbus.bus_env.checks import POSITIVE, Checked, spec_field
+from lexbus.bus_env.config import PROBABILITY, Integer, Real
 from lexbus.controllers.mpc import PASSENGER_LEVELS, LexMPC
 from lexbus.controllers.policy import SB3Policy
 from lexbus.training.features import FeatureConfig, FeatureMap
@@ -171,8 +173,12 @@ class ResidualPolicy(SB3Policy):
 
 
 # ---------------------------------------------------------------------------------- training
+_COUNT = Integer(1, 10**9)
+_COUNT_OR_NONE = Integer(0, 10**9)
+
+
 @dataclass
-class ResidualConfig:
+class ResidualConfig(Checked):
     """Hyperparameters of :func:`train_residual`.
 
     Attributes:
@@ -188,35 +194,28 @@ class ResidualConfig:
     """
 
     teacher: dict[str, Any] = field(default_factory=lambda: dict(TEACHER_MPC))
-    bound: float = 1.0
+    bound: float = spec_field(1.0, Real(0.0, 2.0, open_low=True))
     hidden: tuple[int, ...] = (64, 64)
     activation: str = "tanh"
-    epochs: int = 40
-    batch_size: int = 1024
-    learning_rate: float = 1e-3
+    epochs: int = spec_field(40, _COUNT)
+    batch_size: int = spec_field(1024, _COUNT)
+    learning_rate: float = spec_field(1e-3, POSITIVE)
     suites: tuple[str, ...] = TARGET_SUITES
-    bc_episodes: int = 20
-    dagger_iters: int = 4
-    dagger_episodes: int = 10
-    beta0: float = 0.5
-    heldout_episodes: int = 4
-    seed: int = 0
+    bc_episodes: int = spec_field(20, _COUNT)
+    dagger_iters: int = spec_field(4, _COUNT_OR_NONE)
+    dagger_episodes: int = spec_field(10, _COUNT_OR_NONE)
+    beta0: float = spec_field(0.5, PROBABILITY)
+    heldout_episodes: int = spec_field(4, _COUNT_OR_NONE)
+    seed: int = spec_field(0, _COUNT_OR_NONE)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         self.hidden = tuple(int(h) for h in self.hidden)
         self.suites = tuple(self.suites)
-        if not (math.isfinite(self.bound) and 0.0 < self.bound <= 2.0):
-            raise ValueError(f"residual 'bound' must be in (0, 2], got {self.bound!r}")
-        if not 0.0 <= self.beta0 <= 1.0:
-            raise ValueError(f"residual 'beta0' must be in [0, 1], got {self.beta0!r}")
-        for name in ("bc_episodes", "epochs", "batch_size"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"residual '{name}' must be >= 1, got {getattr(self, name)!r}")
-        for name in ("dagger_iters", "dagger_episodes", "heldout_episodes"):
-            if int(getattr(self, name)) < 0:
-                raise ValueError(f"residual '{name}' must be >= 0, got {getattr(self, name)!r}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"ResidualConfig.hidden must be positive widths, got {self.hidden!r}")
         if not self.suites:
-            raise ValueError("residual 'suites' must name at least one suite")
+            raise ValueError("ResidualConfig.suites must name at least one suite")
 
     def fit_config(self) -> ImitationConfig:
         return ImitationConfig(hidden=self.hidden, activation=self.activation,
@@ -362,17 +361,70 @@ def residual_policy_from_spec(spec: Mapping[str, Any], folder: Path,
                           correction=correction)
 
 
+def correction_report(agent_name: str = "agent", episodes: int = 100, split: str = "test",
+                      suites: Sequence[str] = TARGET_SUITES,
+                      progress: bool = True) -> dict[str, dict[str, float]]:
+    """The learned correction the shipped agent applies on the benchmark's episodes of
+    ``suites`` (the same env, seeds and shield as ``lexbus bench``): per suite and over all,
+    decisions, mean and largest |applied correction| (m/s^3)."""
+    from tqdm import tqdm
+
+    from lexbus.evaluation.suites import load_suites
+    from lexbus.training import load_pretrained
+
+    all_suites = load_suites()
+    out: dict[str, dict[str, float]] = {}
+    total = {"decisions": 0, "sum": 0.0, "max": 0.0}
+    bar = tqdm(total=episodes * len(suites), disable=not progress, desc="correction report")
+    for name in suites:
+        suite = all_suites[name]
+        agent = load_pretrained(agent_name)
+        env = agent.wrap(suite.make_env())
+        for episode in suite.episodes(episodes, split):
+            obs, _ = env.reset(seed=episode.seed, options=suite.reset_options(episode))
+            agent.reset()
+            done = False
+            while not done:
+                action, _ = agent.predict(obs)
+                obs, _, terminated, truncated, _ = env.step(action)
+                done = terminated or truncated
+            bar.update()
+        env.close()
+        stats = agent.policy.correction_stats
+        out[name] = stats
+        total["decisions"] += stats["decisions"]
+        total["sum"] += stats["mean_abs_m_s3"] * stats["decisions"]
+        total["max"] = max(total["max"], stats["max_abs_m_s3"])
+    bar.close()
+    n = total["decisions"]
+    out["all"] = {"decisions": n, "mean_abs_m_s3": total["sum"] / n if n else 0.0,
+                  "max_abs_m_s3": total["max"]}
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    from lexbus.argtypes import user_errors
+    from lexbus.argtypes import positive_int, user_errors
 
     parser = argparse.ArgumentParser(
         prog="python -m lexbus.training.residual",
         description="Train the residual correction over LexMPC by DAgger from the "
                     "passenger-aware teacher (lexmpc-passenger).")
     parser.add_argument("--config", help="YAML file of ResidualConfig fields")
-    parser.add_argument("--out", required=True, help="run folder to write")
+    parser.add_argument("--out", help="run folder to write (training)")
     parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--report", action="store_true",
+                        help="instead of training: the shipped agent's mean and largest "
+                             "correction on the benchmark episodes of the target suites")
+    parser.add_argument("--episodes", type=positive_int, default=100,
+                        help="episodes per suite of --report (default 100)")
+    parser.add_argument("--split", choices=("train", "validation", "test"), default="test")
     args = parser.parse_args(argv)
+    if args.report:
+        report = correction_report(episodes=args.episodes, split=args.split)
+        print(json.dumps(report, indent=1))
+        return 0
+    if not args.out:
+        parser.error("--out is required for training")
     with user_errors(parser):
         fields: dict[str, Any] = {}
         if args.config:
