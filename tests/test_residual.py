@@ -112,7 +112,7 @@ def test_tiny_training_run_writes_a_loadable_shielded_agent(tmp_path) -> None:
     assert [h["iteration"] for h in metrics["history"]] == [0, 1]
     assert metrics["history"][1]["student_steps"] > 0
     spec = json.loads((tmp_path / "agent.json").read_text())
-    assert spec["kind"] == "residual" and spec["shield"]["mode"] == "project"
+    assert spec["kind"] == "residual" and spec["shield"]["mode"] == "override"
     agent = _from_spec(tmp_path / "agent.json", "tiny")
     env = agent.wrap(_env())
     assert type(env).__name__ == "MPCShield"
@@ -130,7 +130,7 @@ def test_shipped_agent_and_its_switched_off_twin() -> None:
 
     on, off = load_pretrained("agent"), load_pretrained("agent-no-correction")
     assert on.policy.correction and not off.policy.correction
-    assert on.shield_mode == off.shield_mode == "project"
+    assert on.shield_mode == off.shield_mode == "override"
     assert on.spec["teacher"]["comfort_jerk"] > 0
 
 

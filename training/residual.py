@@ -28,7 +28,8 @@ every step of every rollout. Rollouts are drawn from the *train* seeds of the be
 the agent is judged on (``evaluation/suites.yaml``); the held-out report uses validation seeds.
 
 Safety is the shield's, as for every shipped agent: the policy drives inside
-``MPCShield(env, mode="project")`` (:mod:`lexbus.controllers.shield`).
+``MPCShield(env, mode="override")`` (:mod:`lexbus.controllers.shield`): where its action has
+no safe continuation, the strict LexMPC's is executed.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from lexbus.bus_env.checks import POSITIVE, Checked, spec_field
+from lexbus.bus_env.checks import POSITIVE, Checked, require_choice, spec_field
 from lexbus.bus_env.config import PROBABILITY, Integer, Real
 from lexbus.controllers.mpc import PASSENGER_LEVELS, LexMPC
 from lexbus.controllers.policy import SB3Policy
@@ -173,6 +174,8 @@ class ResidualPolicy(SB3Policy):
 
 
 # ---------------------------------------------------------------------------------- training
+#: the shield modes the agent can ship with (:mod:`lexbus.controllers.shield`)
+SHIELD_MODES = ("project", "override")
 _COUNT = Integer(1, 10**9)
 _COUNT_OR_NONE = Integer(0, 10**9)
 
@@ -191,6 +194,10 @@ class ResidualConfig(Checked):
         beta0: probability of the teacher's action in the first DAgger iteration (halved after).
         heldout_episodes: validation-seed episodes per suite for the reported errors.
         seed: of the seed draws and the net.
+        shield_mode: the shield the agent ships with: ``"override"`` (the strict LexMPC's
+            action when the agent's is unsafe; chosen on validation seeds: ``"project"``, the
+            closest safe jerk, cost 0.25 falls per episode even on the MPC's own actions,
+            docs/performance.md) or ``"project"``.
     """
 
     teacher: dict[str, Any] = field(default_factory=lambda: dict(TEACHER_MPC))
@@ -207,6 +214,7 @@ class ResidualConfig(Checked):
     beta0: float = spec_field(0.5, PROBABILITY)
     heldout_episodes: int = spec_field(4, _COUNT_OR_NONE)
     seed: int = spec_field(0, _COUNT_OR_NONE)
+    shield_mode: str = "override"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -216,6 +224,7 @@ class ResidualConfig(Checked):
             raise ValueError(f"ResidualConfig.hidden must be positive widths, got {self.hidden!r}")
         if not self.suites:
             raise ValueError("ResidualConfig.suites must name at least one suite")
+        require_choice(self, "shield_mode", SHIELD_MODES)
 
     def fit_config(self) -> ImitationConfig:
         return ImitationConfig(hidden=self.hidden, activation=self.activation,
@@ -345,7 +354,7 @@ def train_residual(config: ResidualConfig, out: str | Path | None = None,
         spec = {"kind": "residual", "model": "agent.npz", "bound": config.bound,
                 "base": dict(BASE_MPC), "teacher": dict(config.teacher),
                 "feature_config": fmap.config.as_dict(), "normalize": None,
-                "shield": {"mode": "project", "config": {}}}
+                "shield": {"mode": config.shield_mode, "config": {}}}
         (out / "agent.json").write_text(json.dumps(spec, indent=1))
         (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
     return net, metrics

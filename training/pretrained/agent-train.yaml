@@ -16,3 +16,4 @@ dagger_episodes: 20
 beta0: 0.5
 heldout_episodes: 2
 seed: 0
+shield_mode: override
