@@ -89,8 +89,7 @@ class ResidualPolicy(SB3Policy):
     def __init__(self, net: NumpyMLP | None, feature_map: FeatureMap, bound: float,
                  base: Mapping[str, Any] | None = None, env: Any = None,
                  correction: bool = True) -> None:
-        if not (math.isfinite(bound) and 0.0 < bound <= 2.0):
-            raise ValueError(f"bound must be in (0, 2] (normalised jerk), got {bound!r}")
+        bound = _BOUND.check_as("bound", bound)
         if correction and net is None:
             raise ValueError("correction=True needs a net")
         if net is not None and net.n_inputs != feature_map.size + 1:
@@ -98,7 +97,7 @@ class ResidualPolicy(SB3Policy):
                              f"{feature_map.size} + the base action")
         self.net = net
         self.feature_map = feature_map
-        self.bound = float(bound)
+        self.bound = bound
         self.base_options = dict(base or BASE_MPC)
         self.correction = bool(correction)
         self.env: Any = None
@@ -113,10 +112,8 @@ class ResidualPolicy(SB3Policy):
         """Drive ``env``: build the base MPC on it and read its observation fields by name."""
         self.env = env
         self.base = make_mpc(env, self.base_options)
-        fields = getattr(env.unwrapped, "observation_fields", None)
-        if fields is not None:
-            self.feature_map = self.feature_map.for_fields(fields)
         base_env = env.unwrapped
+        self.feature_map = self.feature_map.for_fields(base_env.observation_fields)
         self._max_jerk = float(base_env.config["max_jerk"])
         self._jerk_step = self._max_jerk * float(base_env.config["dt"])  # m/s^2 per unit action
         self._comfort = float(base_env.params.comfort_accel)
@@ -128,13 +125,12 @@ class ResidualPolicy(SB3Policy):
         if self.base is not None:
             self.base.reset()
 
-    def correction_of(self, obs: np.ndarray, base_action: float) -> float:
-        """The learned correction (normalised jerk) at ``obs`` given the base's action."""
-        assert self.net is not None
-        x = np.append(self.feature_map(obs), base_action)
-        return self.bound * math.tanh(float(self.net.forward(x)[0]))
+    def net_input(self, obs: np.ndarray, base_action: float) -> np.ndarray:
+        """The net's input: the scaled features of ``obs`` and the base's action."""
+        return np.append(self.feature_map(obs), base_action)
 
-    def corrected(self, obs: np.ndarray, base_action: float) -> float:
+    def corrected(self, obs: np.ndarray, base_action: float,
+                  net_input: np.ndarray | None = None) -> float:
         """The base's action plus the learned correction, within the comfort guard.
 
         Guard: the corrected command a_cmd + jerk dt lies between the base's command a_b and
@@ -145,8 +141,10 @@ class ResidualPolicy(SB3Policy):
         a small learned error there would count as time above a_c). What stays learnable is
         what the passengers gain most from: braking earlier with a gentler onset (the
         teacher's jerk level) and gentler launches."""
+        assert self.net is not None
         b = base_action
-        a = min(1.0, max(-1.0, b + self.correction_of(obs, b)))
+        x = self.net_input(obs, b) if net_input is None else net_input
+        a = b + self.bound * math.tanh(float(self.net.forward(x)[0]))
         a_cmd = float(obs[self._accel_command])
         a_base = a_cmd + b * self._jerk_step
         lo = min(a_base, -self._comfort)
@@ -176,6 +174,8 @@ class ResidualPolicy(SB3Policy):
 # ---------------------------------------------------------------------------------- training
 #: the shield modes the agent can ship with (:mod:`lexbus.controllers.shield`)
 SHIELD_MODES = ("project", "override")
+#: the largest correction, normalised jerk (2: from one end of the action range to the other)
+_BOUND = Real(0.0, 2.0, open_low=True)
 _COUNT = Integer(1, 10**9)
 _COUNT_OR_NONE = Integer(0, 10**9)
 
@@ -201,7 +201,7 @@ class ResidualConfig(Checked):
     """
 
     teacher: dict[str, Any] = field(default_factory=lambda: dict(TEACHER_MPC))
-    bound: float = spec_field(1.0, Real(0.0, 2.0, open_low=True))
+    bound: float = spec_field(1.0, _BOUND)
     hidden: tuple[int, ...] = (64, 64)
     activation: str = "tanh"
     epochs: int = spec_field(40, _COUNT)
@@ -253,7 +253,8 @@ def rollouts(suite: Any, seeds: Sequence[int], teacher_options: Mapping[str, Any
     else:
         base = make_mpc(env, BASE_MPC)
     teacher = make_mpc(env, teacher_options)
-    fmap = FeatureMap(FeatureConfig.from_env(env))
+    fmap = student.feature_map if student is not None else \
+        FeatureMap(FeatureConfig.from_env(env))
     xs: list[np.ndarray] = []
     ys: list[float] = []
     stats = {"episodes": 0, "steps": 0, "student_steps": 0, "abs_label_sum": 0.0}
@@ -265,13 +266,13 @@ def rollouts(suite: Any, seeds: Sequence[int], teacher_options: Mapping[str, Any
         while not done:
             b = float(base.predict(obs)[0][0])
             t = float(teacher.predict(obs)[0][0])
-            x = np.append(fmap(obs), b).astype(np.float32)
-            xs.append(x)
+            x = np.append(fmap(obs), b)
+            xs.append(x.astype(np.float32))
             ys.append(_target(t, b, bound))
             stats["abs_label_sum"] += abs(t - b)
             action = t
             if student is not None and rng.random() >= beta:
-                action = student.corrected(obs, b)
+                action = student.corrected(obs, b, x)
                 stats["student_steps"] += 1
             obs, _, terminated, truncated, _ = env.step(np.array([action], dtype=np.float32))
             done = terminated or truncated
