@@ -100,6 +100,7 @@ from typing import Any
 
 import numpy as np
 
+from lexbus.bus_env.config import POSITIVE
 from lexbus.bus_env.params import BusParams
 from lexbus.controllers.closed_loop import ClosedLoopMPC, LeadVehicle, plan_state
 from lexbus.controllers.closed_loop import lead_vehicle_bound as lead_vehicle_bound  # re-exported
@@ -160,12 +161,14 @@ class _Formulation:
         if self.hard_accel:
             rows.append(Aq[1:K])
             parts.append(("accel", n))
+        # the interval jerks a_{k+1} - a_k, k = 0..K-1 (a_0's part is the constant), of the
+        # hard jerk rows and of the soft level cjerk
+        D = Aq[1:] - Aq[:-1]
+        self.jerk_const_a = Aa[1:] - Aa[:-1]
         self.jerk_rows = max_jerk is not None
         if self.jerk_rows:
-            D = Aq[1:] - Aq[:-1]  # a_{k+1} - a_k, k = 0..K-1
             rows.append(D)
             parts.append(("jerk", K))
-            self.jerk_const_a = Aa[1:] - Aa[:-1]
         self.hard_obstacle = policy in ("comfort", "at_all_cost")
         if self.hard_obstacle:
             rows.append(X[1:])
@@ -198,10 +201,8 @@ class _Formulation:
         if policy in ("strict", "at_all_cost"):
             levels.append(Level("comfort", Aq[1:K], "inequality"))
         if comfort_jerk is not None:
-            # a_{k+1} - a_k, k = 0..K-1, within +-j_c T_k (a_0's part is the constant)
-            levels.append(Level("cjerk", Aq[1:] - Aq[:-1], "inequality"))
+            levels.append(Level("cjerk", D, "inequality"))  # within +-j_c T_k
             self._cjerk_bound = comfort_jerk * m.intervals
-            self._cjerk_const_a = Aa[1:] - Aa[:-1]
         for k in range(1, K + 1):
             row = V[k : k + 1]
             if speed_levels == "settling" and k < K:
@@ -250,7 +251,7 @@ class _Formulation:
             elif level.name == "passenger":
                 data.append(self._passenger_bounds)
             elif level.name == "cjerk":
-                jc = self._cjerk_const_a * a0
+                jc = self.jerk_const_a * a0
                 data.append((-self._cjerk_bound - jc, self._cjerk_bound - jc))
             elif level.name == "comfort":
                 if comfort_bound is None:
@@ -290,18 +291,9 @@ class _Formulation:
             {lv.name: lv.value for lv in sol.levels})
 
 
-def _positive_or_none(name: str, value: Any, unit: str) -> float | None:
-    """``value`` as a float if it is a finite number > 0, None if None; else ValueError."""
-    if value is None:
-        return None
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
-                                                                    np.floating)):
-        raise ValueError(f"{name} must be a positive number ({unit}) or None, "
-                         f"got {value!r}")
-    x = float(value)
-    if not (math.isfinite(x) and x > 0.0):
-        raise ValueError(f"{name} must be finite and > 0 ({unit}), got {value!r}")
-    return x
+def _positive_or_none(name: str, value: Any) -> float | None:
+    """None, or ``value`` checked as a finite number > 0 (the config validator's rule)."""
+    return None if value is None else POSITIVE.check_as(name, value)
 
 
 def plan_status(sol: LexSolution, tolerance: float) -> str:
@@ -369,8 +361,8 @@ class LexMPC(ClosedLoopMPC):
                              f"{SPEED_LEVELS}")
         self.speed_levels = speed_levels
         #: a_p (m/s^2) of the ``passenger`` level and j_c (m/s^3) of the ``cjerk`` level, or None
-        self.passenger_accel = _positive_or_none("passenger_accel", passenger_accel, "m/s^2")
-        self.comfort_jerk = _positive_or_none("comfort_jerk", comfort_jerk, "m/s^3")
+        self.passenger_accel = _positive_or_none("passenger_accel", passenger_accel)
+        self.comfort_jerk = _positive_or_none("comfort_jerk", comfort_jerk)
         self.policy = policy
         self.params = params or BusParams()
         self.settings = settings or LexSettings()
