@@ -14,6 +14,9 @@ Householder reflection per added row and by Givens rotations when a row leaves (
 each instead of a new factorisation), and projections are repeated when they cancel (see
 :func:`_project`). Floating-point errors follow NumPy (``error_model="numpy"``: inf/nan,
 never an exception); the callers check every result for finiteness and feasibility.
+Rows and arrays are copied element by element, never by slice assignment (``A[k, :] = c``):
+numba compiles a formatted shape-mismatch error for every slice assignment, which was a third
+of the kernels' first-use compile time.
 """
 
 from __future__ import annotations
@@ -165,7 +168,8 @@ def _drop_row(A: np.ndarray, rows: np.ndarray, sides: np.ndarray, k: int, pos: i
     if g_lo[i_out] >= 0:
         excluded[g_lo[i_out]] = False
     for kk in range(pos, k - 1):
-        A[kk, :] = A[kk + 1, :]
+        for i in range(A.shape[1]):
+            A[kk, i] = A[kk + 1, i]
         rows[kk] = rows[kk + 1]
         sides[kk] = sides[kk + 1]
     return k - 1
@@ -208,7 +212,8 @@ def _add_row(A: np.ndarray, rows: np.ndarray, sides: np.ndarray, k: int, i_in: i
              C: np.ndarray, g_up: np.ndarray, g_lo: np.ndarray, excluded: np.ndarray) -> int:
     """Constraint row i_in joins the working set (its one-sided rows leave the ratio test);
     returns the new count. The caller updates the factorisation."""
-    A[k, :] = C[i_in, :]
+    for i in range(A.shape[1]):
+        A[k, i] = C[i_in, i]
     rows[k] = i_in
     sides[k] = side
     if g_up[i_in] >= 0:
@@ -237,7 +242,9 @@ def _initial_working_set(C: np.ndarray, init_rows: np.ndarray, init_sides: np.nd
     for kk in range(init_rows.size):
         k = _add_row(A, rows, sides, k, init_rows[kk], init_sides[kk], C, g_up, g_lo, excluded)
     if q0.shape[0] == n:
-        q[:, :] = q0
+        for i in range(n):
+            for jj in range(n):
+                q[i, jj] = q0[i, jj]
         for i in range(k):
             for jj in range(k):
                 r[i, jj] = r0[i, jj] if jj >= i else 0.0
@@ -322,7 +329,8 @@ def chain_kernel(
                     k = _drop_row(A, rows, sides, k, best, g_up, g_lo, excluded)
                     dependent = False
             if not dependent:
-                A[k, :] = c_prev
+                for i in range(c_prev.size):
+                    A[k, i] = c_prev[i]
                 rows[k] = -1 - (j - 1)
                 sides[k] = 0
                 _qr_append(q, r, k, c_prev)

@@ -64,7 +64,8 @@ def continuation_candidates(shifted: np.ndarray, target: float, c: np.ndarray, c
                     free = u[i] > lo + 1e-12 if r > 0 else u[i] < hi - 1e-12
                     if free:
                         u[i] = min(max(u[i] - f, lo), hi)
-            cols[:, J] = u
+            for i in range(u.size):
+                cols[i, J] = u[i]
             J += 1
     return cols[:, :J]
 

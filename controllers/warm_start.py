@@ -89,7 +89,8 @@ def _stop_profiles(h: np.ndarray, v0: float, a0: float, lo: float, hi: float, st
         if not _stop_profile(h, v0, a0, b, u, x):
             continue
         found = True
-        last[:] = u
+        for k in range(K - 1):
+            last[k] = u[k]
         inside = True
         for k in range(K):
             if not x[k] <= bound[k]:
@@ -99,7 +100,8 @@ def _stop_profiles(h: np.ndarray, v0: float, a0: float, lo: float, hi: float, st
             return True
         if hi <= lo:
             break
-    u[:] = last
+    for k in range(K - 1):
+        u[k] = last[k]
     return found
 
 
