@@ -338,7 +338,8 @@ class BareDaqpLex:
             fin = np.isfinite(vec0)
             cols = [np.where(fin, vec0, 0.0)]
             for lo_d, hi_d in diffs:
-                d = (lo_d if i == 0 else hi_d) - vec0
+                with np.errstate(invalid="ignore"):  # inf - inf where the bound is absent
+                    d = (lo_d if i == 0 else hi_d) - vec0
                 cols.append(np.where(fin, d, 0.0))
             M = np.column_stack(cols)
             M[:, 0] -= M[:, 1:] @ base

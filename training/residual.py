@@ -142,9 +142,14 @@ class ResidualPolicy(SB3Policy):
         what the passengers gain most from: braking earlier with a gentler onset (the
         teacher's jerk level) and gentler launches."""
         assert self.net is not None
+        x = self.net_input(obs, base_action) if net_input is None else net_input
+        return self.guarded(obs, base_action, float(self.net.forward(x)[0]))
+
+    def guarded(self, obs: np.ndarray, base_action: float, raw: float) -> float:
+        """The action for the net's raw output ``raw``: ``b + bound * tanh(raw)`` within the
+        comfort guard of :meth:`corrected` (RL fine-tuning acts through this)."""
         b = base_action
-        x = self.net_input(obs, b) if net_input is None else net_input
-        a = b + self.bound * math.tanh(float(self.net.forward(x)[0]))
+        a = b + self.bound * math.tanh(raw)
         a_cmd = float(obs[self._accel_command])
         a_base = a_cmd + b * self._jerk_step
         lo = min(a_base, -self._comfort)
