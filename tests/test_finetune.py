@@ -38,6 +38,11 @@ def test_reward_is_the_weighted_passenger_cost() -> None:
     assert r(info, 0.1, 0.5, 10.0) == pytest.approx(-(2.0 + 1.0 + 0.15 + 0.2))
     assert r({"passenger_falls": 0, "passenger_steps": 0, "comfort_excess_time": 0.0},
              0.1, 1.0, 10.0) == pytest.approx(0.0)
+    shaped = PassengerReward(fall=0.0, step=0.0, comfort=0.0, time=0.0, margin=2.0,
+                             margin_threshold=0.5)
+    margins = np.array([1.0, 0.3, -1.0, 0.5, -0.2])  # the fallen (-1) are left out
+    assert shaped(info, 0.1, 1.0, 10.0, margins) == pytest.approx(-2.0 * 0.1 * (0.2 + 0.7))
+    assert r(info, 0.1, 0.5, 10.0, margins) == r(info, 0.1, 0.5, 10.0)  # weight 0: unused
     with pytest.raises(ValueError, match="PassengerReward.fall"):
         PassengerReward(fall=-1.0)
 
@@ -98,6 +103,16 @@ def test_frozen_actor_exports_the_initial_net_exactly(tmp_path) -> None:
     assert agent.shield_mode == "override"
     spec = json.loads((tmp_path / "agent.json").read_text())
     assert spec["kind"] == "residual" and spec["finetune"]["from"] == "agent"
+
+
+def test_learning_curve_windows_the_episodes(tmp_path) -> None:
+    from lexbus.training.finetune import plot_learning_curve
+
+    rows = [{"timesteps": 1000.0 * i, "episodes": 2.0, "falls": float(i), "comfort_s": 1.0,
+             "speed_ratio": 0.6, "steps": 1.0, "collision": 0.0} for i in range(1, 8)]
+    path = plot_learning_curve(rows, tmp_path / "curve.png", window=4,
+                               reference={"falls": 3.0})
+    assert path.stat().st_size > 10_000
 
 
 def test_training_changes_the_actor(tmp_path) -> None:

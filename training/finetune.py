@@ -14,10 +14,13 @@ path the agent is judged in), episodes drawn from the suites' *train* seeds. The
 (:class:`PassengerReward`) is per step::
 
     r = -(w_fall * falls + w_step * recovery steps + w_comfort * seconds above a_c
-          + w_time * (dt - dx / v_des))
+          + w_time * (dt - dx / v_des)
+          + w_margin * dt * sum_i max(0, m_0 - margin_i))
 
-the last term is the time lost against driving at the desired speed (its sum over an episode
-is the time lost to the route, or the distance lost at the time limit, in seconds).
+the fourth term is the time lost against driving at the desired speed (its sum over an episode
+is the time lost to the route, or the distance lost at the time limit, in seconds); the last
+penalises the standing passengers' balance margins below m_0 (``bus_env/passengers.py``: 1 =
+capture point centred, 0 = at the edge of the support), a dense signal before a fall.
 
 PPO (stable-baselines3) starts from the shipped net: the actor's layers are the DAgger net's
 (same widths, tanh), its Gaussian has a small fixed-at-start ``log_std``; the critic is new,
@@ -63,13 +66,23 @@ class PassengerReward(Checked):
     step: float = spec_field(0.05, NONNEGATIVE)
     comfort: float = spec_field(1.0, NONNEGATIVE)
     time: float = spec_field(1.0, NONNEGATIVE)
+    margin: float = spec_field(0.0, NONNEGATIVE)
+    margin_threshold: float = spec_field(0.5, Real(0.0, 1.0))
 
-    def __call__(self, info: Mapping[str, Any], dt: float, dx: float, v_des: float) -> float:
+    def __call__(self, info: Mapping[str, Any], dt: float, dx: float, v_des: float,
+                 margins: np.ndarray | None = None) -> float:
+        """The step's reward; ``margins``: the passengers' balance margins after the step
+        (``bus_env.passengers``; -1 for the fallen, who are left out)."""
         lost = dt - dx / v_des if v_des > 0.0 else 0.0
-        return -(self.fall * float(info["passenger_falls"])
-                 + self.step * float(info["passenger_steps"])
-                 + self.comfort * float(info["comfort_excess_time"])
-                 + self.time * lost)
+        cost = (self.fall * float(info["passenger_falls"])
+                + self.step * float(info["passenger_steps"])
+                + self.comfort * float(info["comfort_excess_time"])
+                + self.time * lost)
+        if self.margin > 0.0 and margins is not None and margins.size:
+            standing = margins[margins > -1.0]
+            short = np.maximum(self.margin_threshold - standing, 0.0)
+            cost += self.margin * dt * float(short.sum())
+        return -cost
 
 
 class CorrectionEnv(gym.Env):
@@ -147,7 +160,9 @@ class CorrectionEnv(gym.Env):
         obs, _, terminated, truncated, info = self._envs[self._current].step(
             np.array([a], dtype=np.float32))
         dx = float(info["position"]) - x0
-        reward = self.reward_fn(info, self._dt, dx, v_des)
+        passengers = self._envs[self._current].unwrapped.passengers
+        margins = passengers.margins if passengers is not None else None
+        reward = self.reward_fn(info, self._dt, dx, v_des, margins)
         ep = self._episode
         ep["falls"] += int(info["passenger_falls"])
         ep["steps"] += int(info["passenger_steps"])
@@ -348,6 +363,47 @@ def _checkpoint_callback(every: int, folder: Path | None, like: NumpyMLP) -> Any
     return ActorCheckpoints()
 
 
+def plot_learning_curve(rows: Sequence[Mapping[str, float]], path: str | Path,
+                        window: int = 150, reference: Mapping[str, float] | None = None) -> Path:
+    """Falls, seconds above a_c and speed ratio of the training episodes against timesteps,
+    as means over windows of about ``window`` episodes (``rows``: ``metrics["curve"]``);
+    ``reference`` (the same keys) draws horizontal lines, e.g. the warm start's validation."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = (("falls", "falls per episode"), ("comfort_s", "t > a_c (s)"),
+            ("speed_ratio", "v / v_des"))
+    xs: list[float] = []
+    ys: dict[str, list[float]] = {k: [] for k, _ in keys}
+    acc: list[Mapping[str, float]] = []
+    for row in rows:
+        acc.append(row)
+        n = sum(r["episodes"] for r in acc)
+        if n >= window or row is rows[-1]:
+            xs.append(row["timesteps"])
+            for k, _ in keys:
+                ys[k].append(sum(r[k] * r["episodes"] for r in acc) / n)
+            acc = []
+    fig, axes = plt.subplots(len(keys), 1, figsize=(6.0, 6.0), sharex=True)
+    for ax, (k, label) in zip(axes, keys, strict=True):
+        ax.plot(xs, ys[k], "o-", color="tab:blue", lw=1.4, ms=3, label="training episodes")
+        if reference is not None and k in reference:
+            ax.axhline(reference[k], color="k", ls="--", lw=1.0, label="warm start")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[-1].set_xlabel("PPO timesteps")
+    fig.suptitle(f"fine-tuning, means over ~{window} training episodes (stochastic policy)",
+                 fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def finetune(config: FinetuneConfig, out: str | Path | None = None,
              log: Any = print) -> tuple[NumpyMLP, dict[str, Any]]:
     """PPO fine-tuning of a residual agent's net (module docstring); writes ``agent.npz``,
@@ -412,6 +468,8 @@ def finetune(config: FinetuneConfig, out: str | Path | None = None,
                                 "timesteps": config.timesteps}
         (out / "agent.json").write_text(json.dumps(new_spec, indent=1))
         (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
+        if curve.rows:
+            plot_learning_curve(curve.rows, out / "curve.png")
     return tuned, metrics
 
 
