@@ -23,7 +23,10 @@ the previous step, shifted by dt, stays representable: recursive feasibility of 
 constraint (Sec. II). The executed jerk in mode ``"project"`` is the solution's (a_1 - a_0)/dt,
 the closest action in jerk that keeps a safe continuation (a minimally invasive safety filter);
 in mode ``"override"`` it is the policy's action if that is safe and a reference
-``LexMPC("strict")``'s action otherwise (classic shielding).
+``LexMPC("strict")``'s action otherwise (classic shielding), the reference's action itself
+passed through the same check: where it has no safe continuation, the closest action to it that
+has one is executed (the reference's plan from a state just before a bound can creep on into the
+obstacle: LexMPC's stop creep, seen with the residual agent 8 cm before an obstacle).
 
 Speed. The question is a tiny LP/QP, but a cold LexQP solve costs milliseconds. Most of the time
 the answer is "yes" and a *certificate* suffices: the previous continuation at the same absolute
@@ -755,7 +758,11 @@ class MPCShield(gym.Wrapper):
         env_act = act if self.action_chain.identity else self.action_chain.to_env(act)
         if env_act.size != 1 or not np.isfinite(env_act[0]):
             raise ValueError(f"action {action!r} arrives at the env as {env_act!r}")
-        u = float(env_act[0])
+        jerk, a1 = self._env_target(float(env_act[0]))
+        return jerk, a1, act
+
+    def _env_target(self, u: float) -> tuple[float, float]:
+        """(jerk m/s^3, effective a_1 m/s^2) of the base env's action ``u``."""
         u = -1.0 if u < -1.0 else (1.0 if u > 1.0 else u)
         jerk = u * self.action_scale
         je = min(max(jerk, -self._phys_jerk), self._phys_jerk)
@@ -764,7 +771,34 @@ class MPCShield(gym.Wrapper):
         a1 = min(max(a1, lo), hi)
         if self._v <= 0.0 and self._a <= 0.0 and a1 < 0.0:
             a1 = 0.0  # at rest a braking command keeps the bus at rest (bus_env.dynamics)
-        return jerk, a1, act
+        return jerk, a1
+
+    def _solve(self, prob: ContinuationProblem, target: float, x_obs: np.ndarray,
+               shifted: np.ndarray | None) -> tuple[np.ndarray, float, str]:
+        """The LexQP's continuation closest to first acceleration ``target`` (its policy
+        level), its collision level's value and status."""
+        self.lexqp_solves += 1
+        e, lo, hi, data = prob.bounds(self._v, self._a, x_obs)
+        data[-1] = np.array([target])
+        sol = prob.solver.solve(e, lo, hi, data, initial_guess=shifted, check=False)
+        return sol.z, sol.value("collision"), sol.status
+
+    def _certified(self, prob: ContinuationProblem, jerk: float, target: float,
+                   x_obs: np.ndarray, shifted: np.ndarray | None) -> np.ndarray | None:
+        """A continuation whose first acceleration is ``target`` and that meets every hard row
+        and inequality level with zero violation (the certificate of the module docstring), or
+        None when none of the cheap candidates is one."""
+        if self.stops_within_period(jerk, x_obs):
+            u = np.zeros(prob.n)
+            u[0] = target
+            return u
+        v0, a0 = self._v, self._a
+        cands = prob.stop_candidates(target, v0, a0)
+        j = prob.certify(cands, v0, a0, x_obs)
+        if j < 0 and shifted is not None:
+            cands = prob.candidates(shifted, target, v0, a0)
+            j = prob.certify(cands, v0, a0, x_obs)
+        return cands[:, j] if j >= 0 else None
 
     def stops_within_period(self, jerk: float, x_obs: np.ndarray) -> bool:
         """True when the policy's non-positive ``jerk`` (m/s^3) brings the moving bus to rest
@@ -800,23 +834,11 @@ class MPCShield(gym.Wrapper):
         x_obs = self.obstacle_bounds(prob.times)
         abs_times = t + prob.times
         shifted = self._cont.at(abs_times[1:-1]) if self._cont is not None else None
-        how = "certificate"
         collision = 0.0
         status = "optimal"
-        u = None
         stop = self.stops_within_period(action_jerk, x_obs)
-        if stop:
-            how = "stop"
-            u = np.zeros(prob.n)
-            u[0] = target
-        else:
-            cands = prob.stop_candidates(target, v0, a0)
-            j = prob.certify(cands, v0, a0, x_obs)
-            if j < 0 and shifted is not None:
-                cands = prob.candidates(shifted, target, v0, a0)
-                j = prob.certify(cands, v0, a0, x_obs)
-            if j >= 0:
-                u = cands[:, j]
+        how = "stop" if stop else "certificate"
+        u = self._certified(prob, action_jerk, target, x_obs, shifted)
         if u is None and v0 <= 0.0 and a0 == 0.0 and float(np.min(x_obs)) <= self.config.tolerance:
             # at rest on the bound (a stop line, an obstacle just ahead): standing still is the
             # only continuation (every x_k <= ~0 with v >= 0), so it is the LexQP's answer
@@ -824,20 +846,27 @@ class MPCShield(gym.Wrapper):
             u = np.zeros(prob.n)
         if u is None:
             how = "lexqp"
-            self.lexqp_solves += 1
-            e, lo, hi, data = prob.bounds(v0, a0, x_obs)
-            data[-1] = np.array([target])
-            sol = prob.solver.solve(e, lo, hi, data, initial_guess=shifted, check=False)
-            u = sol.z
-            collision = sol.value("collision")
-            status = sol.status
+            u, collision, status = self._solve(prob, target, x_obs, shifted)
         active = abs(float(u[0]) - target) > self.config.tolerance
         executed = act
+        reference_used = False
+        if active and self._reference is not None:
+            # mode "override": the reference LexMPC's action, itself through the shield (it is
+            # executed where the shield finds it safe, else the closest safe action to it): from
+            # a state close to a bound its plan may creep on into the obstacle (LexMPC's stop
+            # creep; seen with the residual agent 8 cm before an obstacle)
+            assert self._obs is not None
+            ref, _ = self._reference.predict(self._obs)
+            ref = np.asarray(ref, dtype=np.float32).reshape(1)
+            ref_jerk, ref_target = self._env_target(float(ref[0]))
+            u_ref = self._certified(prob, ref_jerk, ref_target, x_obs, shifted)
+            if u_ref is None:
+                u_ref, collision, status = self._solve(prob, ref_target, x_obs, shifted)
+            reference_used = abs(float(u_ref[0]) - ref_target) <= self.config.tolerance
+            u = u_ref
         if active:
-            if self._reference is not None:
-                assert self._obs is not None
-                executed, _ = self._reference.predict(self._obs)
-                executed = np.asarray(executed, dtype=np.float32).reshape(1)
+            if reference_used:
+                executed = ref
             else:
                 jerk = (float(u[0]) - a0) / dt
                 if abs(jerk) <= ROUND_OFF_JERK:
@@ -848,9 +877,7 @@ class MPCShield(gym.Wrapper):
             executed = self.action_chain.from_env(executed)
         if stop:
             cont = _Continuation(abs_times, np.concatenate([[a0], np.zeros(prob.K)]))
-        elif active and self._reference is not None:
-            cont = None  # the reference MPC's plan is its own; re-plan from scratch next step
-        else:
+        else:  # the executed action's safe continuation (the reference's too, when it acts)
             cont = _Continuation(abs_times, np.concatenate([[a0], u, [0.0]]))
         return {"active": active, "executed": executed, "policy": act, "how": how,
                 "collision": collision, "status": status, "continuation": cont}

@@ -142,3 +142,30 @@ def test_correction_report_counts_every_decision_of_the_shipped_agent() -> None:
     stats = report["all"]
     assert stats["decisions"] == report["red-light"]["decisions"] > 100
     assert 0.0 <= stats["mean_abs_m_s3"] <= stats["max_abs_m_s3"] <= 20.0
+
+
+def test_override_shield_does_not_creep_into_an_obstacle() -> None:
+    """Regression (test episode 43 of sudden-obstacle): the fine-tuned agent stops 8 cm before
+    the obstacle; the override shield used to execute the reference LexMPC's action there,
+    which crept on into the obstacle at 0.13 m/s (an avoidable collision). The reference's
+    action is now executed only where it is certified."""
+    from lexbus.evaluation.suites import load_suites
+    from lexbus.training import load_pretrained
+
+    suite = load_suites()["sudden-obstacle"]
+    episode = suite.episode(43, "test")
+    agent = load_pretrained("agent")
+    env = agent.wrap(suite.make_env())
+    obs, _ = env.reset(seed=episode.seed, options=suite.reset_options(episode))
+    agent.reset()
+    done, closest = False, float("inf")
+    fields = list(env.unwrapped.observation_fields)
+    i_d, i_p = fields.index("obstacle_distance"), fields.index("obstacle_present")
+    while not done:
+        action, _ = agent.predict(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        assert not info["collision"]
+        if obs[i_p] > 0.5:
+            closest = min(closest, float(obs[i_d]))
+        done = terminated or truncated
+    assert closest < 0.5  # the episode still reaches the situation it guards against
