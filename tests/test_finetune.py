@@ -79,6 +79,9 @@ def test_correction_env_executes_the_guarded_residual_action() -> None:
         if terminated or truncated:
             break
     assert total < 0.0
+    env.reset(seed=1)
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan], np.float32))
     env.close()
 
 

@@ -121,7 +121,6 @@ class CorrectionEnv(gym.Env):
         fields = list(base.observation_fields)
         self._dt = float(base.config["dt"])
         self._v_des_field = fields.index("desired_speed")
-        self._speed_field = fields.index("speed")
 
     def _observe(self, obs: np.ndarray) -> np.ndarray:
         policy = self._policies[self._current]
@@ -150,8 +149,10 @@ class CorrectionEnv(gym.Env):
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._obs is None:
             raise gym.error.ResetNeeded("CorrectionEnv: call reset() before step()")
-        raw = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0],
-                            -RAW_LIMIT, RAW_LIMIT))
+        raw = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
+        if not np.isfinite(raw):
+            raise ValueError(f"CorrectionEnv: the action must be finite, got {raw!r}")
+        raw = min(RAW_LIMIT, max(-RAW_LIMIT, raw))
         policy = self._policies[self._current]
         obs0 = self._obs
         a = policy.guarded(obs0, self._b, raw)
