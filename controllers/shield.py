@@ -784,21 +784,23 @@ class MPCShield(gym.Wrapper):
         return sol.z, sol.value("collision"), sol.status
 
     def _certified(self, prob: ContinuationProblem, jerk: float, target: float,
-                   x_obs: np.ndarray, shifted: np.ndarray | None) -> np.ndarray | None:
-        """A continuation whose first acceleration is ``target`` and that meets every hard row
+                   x_obs: np.ndarray, shifted: np.ndarray | None
+                   ) -> tuple[np.ndarray | None, bool]:
+        """(a continuation whose first acceleration is ``target`` and that meets every hard row
         and inequality level with zero violation (the certificate of the module docstring), or
-        None when none of the cheap candidates is one."""
+        None when none of the cheap candidates is one; whether ``jerk`` stops the bus safely
+        within the period, :meth:`stops_within_period`)."""
         if self.stops_within_period(jerk, x_obs):
             u = np.zeros(prob.n)
             u[0] = target
-            return u
+            return u, True
         v0, a0 = self._v, self._a
         cands = prob.stop_candidates(target, v0, a0)
         j = prob.certify(cands, v0, a0, x_obs)
         if j < 0 and shifted is not None:
             cands = prob.candidates(shifted, target, v0, a0)
             j = prob.certify(cands, v0, a0, x_obs)
-        return cands[:, j] if j >= 0 else None
+        return (cands[:, j] if j >= 0 else None), False
 
     def stops_within_period(self, jerk: float, x_obs: np.ndarray) -> bool:
         """True when the policy's non-positive ``jerk`` (m/s^3) brings the moving bus to rest
@@ -836,9 +838,8 @@ class MPCShield(gym.Wrapper):
         shifted = self._cont.at(abs_times[1:-1]) if self._cont is not None else None
         collision = 0.0
         status = "optimal"
-        stop = self.stops_within_period(action_jerk, x_obs)
+        u, stop = self._certified(prob, action_jerk, target, x_obs, shifted)
         how = "stop" if stop else "certificate"
-        u = self._certified(prob, action_jerk, target, x_obs, shifted)
         if u is None and v0 <= 0.0 and a0 == 0.0 and float(np.min(x_obs)) <= self.config.tolerance:
             # at rest on the bound (a stop line, an obstacle just ahead): standing still is the
             # only continuation (every x_k <= ~0 with v >= 0), so it is the LexQP's answer
@@ -859,7 +860,7 @@ class MPCShield(gym.Wrapper):
             ref, _ = self._reference.predict(self._obs)
             ref = np.asarray(ref, dtype=np.float32).reshape(1)
             ref_jerk, ref_target = self._env_target(float(ref[0]))
-            u_ref = self._certified(prob, ref_jerk, ref_target, x_obs, shifted)
+            u_ref, _ = self._certified(prob, ref_jerk, ref_target, x_obs, shifted)
             if u_ref is None:
                 u_ref, collision, status = self._solve(prob, ref_target, x_obs, shifted)
             reference_used = abs(float(u_ref[0]) - ref_target) <= self.config.tolerance

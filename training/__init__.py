@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import json
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -211,6 +211,15 @@ def load_agent(source: str | Path, *, trust: bool = False) -> LoadedAgent:
     except (OSError, KeyError, TypeError, json.JSONDecodeError, zipfile.BadZipFile) as err:
         raise ValueError(f"cannot load the agent at {str(source)!r}: "
                          f"{type(err).__name__}: {err}") from err
+
+
+def read_config_fields(path: str | Path, what: str) -> dict[str, Any]:
+    """A YAML file of a config dataclass's fields (:func:`read_yaml`); ``ValueError`` naming
+    ``what`` (e.g. ``"ResidualConfig"``) unless it holds a mapping."""
+    loaded = read_yaml(path)
+    if not isinstance(loaded, Mapping):
+        raise ValueError(f"{path}: expected a mapping of {what} fields")
+    return dict(loaded)
 
 
 def read_yaml(path: str | Path, what: str = "config") -> Any:

@@ -43,8 +43,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from lexbus.bus_env.checks import NONNEGATIVE, POSITIVE, Checked, spec_field
+from lexbus.bus_env.checks import POSITIVE, Checked, spec_field
 from lexbus.bus_env.config import Integer, Real
+from lexbus.bus_env.reward import WEIGHT
 from lexbus.controllers.shield import MPCShield
 from lexbus.training.features import FeatureConfig, FeatureMap
 from lexbus.training.imitation import NumpyMLP
@@ -60,13 +61,14 @@ FIRST_TRAIN_INDEX = 10_000
 
 @dataclass(frozen=True)
 class PassengerReward(Checked):
-    """Per-step cost weights of the fine-tuning reward (module docstring)."""
+    """Per-step cost weights of the fine-tuning reward (module docstring; each weight has the
+    env's reward-weight range, :data:`lexbus.bus_env.reward.WEIGHT`)."""
 
-    fall: float = spec_field(1.0, NONNEGATIVE)
-    step: float = spec_field(0.05, NONNEGATIVE)
-    comfort: float = spec_field(1.0, NONNEGATIVE)
-    time: float = spec_field(1.0, NONNEGATIVE)
-    margin: float = spec_field(0.0, NONNEGATIVE)
+    fall: float = spec_field(1.0, WEIGHT)
+    step: float = spec_field(0.05, WEIGHT)
+    comfort: float = spec_field(1.0, WEIGHT)
+    time: float = spec_field(1.0, WEIGHT)
+    margin: float = spec_field(0.0, WEIGHT)
     margin_threshold: float = spec_field(0.5, Real(0.0, 1.0))
 
     def __call__(self, info: Mapping[str, Any], dt: float, dx: float, v_des: float,
@@ -253,12 +255,19 @@ def _load_init(init: str) -> tuple[dict[str, Any], Path]:
     return spec, folder
 
 
+def _actor_layers(model: Any) -> list[Any]:
+    """The linear layers of PPO's actor mean, input to output."""
+    import torch
+
+    layers = [m for m in model.policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
+    return [*layers, model.policy.action_net]
+
+
 def _copy_actor(model: Any, net: NumpyMLP) -> None:
     """The DAgger net's layers into PPO's actor (same widths)."""
     import torch
 
-    layers = [m for m in model.policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
-    layers.append(model.policy.action_net)
+    layers = _actor_layers(model)
     if len(layers) != len(net.weights):
         raise ValueError(f"the actor has {len(layers)} layers, the net {len(net.weights)}")
     with torch.no_grad():
@@ -271,10 +280,7 @@ def _copy_actor(model: Any, net: NumpyMLP) -> None:
 
 def actor_to_numpy(model: Any, like: NumpyMLP) -> NumpyMLP:
     """PPO's actor mean as a :class:`NumpyMLP` in ``like``'s activation and output format."""
-    import torch
-
-    layers = [m for m in model.policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
-    layers.append(model.policy.action_net)
+    layers = _actor_layers(model)
     return NumpyMLP([layer.weight.detach().cpu().numpy().astype(np.float64) for layer in layers],
                     [layer.bias.detach().cpu().numpy().astype(np.float64) for layer in layers],
                     activation=like.activation, output=like.output)
@@ -487,14 +493,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=None)
     args = parser.parse_args(argv)
     with user_errors(parser):
-        fields: dict[str, Any] = {}
-        if args.config:
-            from lexbus.training import read_yaml
+        from lexbus.training import read_config_fields
 
-            loaded = read_yaml(args.config)
-            if not isinstance(loaded, Mapping):
-                raise ValueError(f"{args.config}: expected a mapping of FinetuneConfig fields")
-            fields.update(loaded)
+        fields = read_config_fields(args.config, "FinetuneConfig") if args.config else {}
         for key in ("timesteps", "seed"):
             if getattr(args, key) is not None:
                 fields[key] = getattr(args, key)

@@ -441,14 +441,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.out:
         parser.error("--out is required for training")
     with user_errors(parser):
-        fields: dict[str, Any] = {}
-        if args.config:
-            from lexbus.training import read_yaml
+        from lexbus.training import read_config_fields
 
-            loaded = read_yaml(args.config)
-            if not isinstance(loaded, Mapping):
-                raise ValueError(f"{args.config}: expected a mapping of ResidualConfig fields")
-            fields.update(loaded)
+        fields = read_config_fields(args.config, "ResidualConfig") if args.config else {}
         if args.seed is not None:
             fields["seed"] = args.seed
         config = ResidualConfig(**fields)
