@@ -23,7 +23,10 @@ the previous step, shifted by dt, stays representable: recursive feasibility of 
 constraint (Sec. II). The executed jerk in mode ``"project"`` is the solution's (a_1 - a_0)/dt,
 the closest action in jerk that keeps a safe continuation (a minimally invasive safety filter);
 in mode ``"override"`` it is the policy's action if that is safe and a reference
-``LexMPC("strict")``'s action otherwise (classic shielding), the reference's action itself
+``LexMPC("strict")``'s action otherwise (classic shielding; a policy action that is within the
+shield's own margins of a safe one, ``accel_margin + tolerance`` in a_1, is projected instead:
+an MPC braking at exactly a_max is not swapped for another controller's action over the
+margin a_max is enforced with), the reference's action itself
 passed through the same check: where it has no safe continuation, the closest action to it that
 has one is executed (the reference's plan from a state just before a bound can creep on into the
 obstacle: LexMPC's stop creep, seen with the residual agent 8 cm before an obstacle).
@@ -130,7 +133,8 @@ class ShieldConfig:
 
     Attributes:
         mode: ``"project"`` (closest safe jerk) or ``"override"`` (reference MPC's action when
-            the policy's is unsafe).
+            the policy's is unsafe beyond ``accel_margin + tolerance`` in a_1; within that band
+            the closest safe action).
         safety: the passenger-safety limit a_max (Sec. IV): ``"hard"`` (never exceeded, as in
             (10)), ``"last_resort"`` (a level after collision avoidance: exceeded only when a
             collision could not be avoided otherwise, as in (8)) or ``"off"`` (collision only).
@@ -698,6 +702,9 @@ class MPCShield(gym.Wrapper):
         self._stop_accel_limit = a_lim
         self._problems: dict[tuple[int, float, float], ContinuationProblem] = {}
         self._reference: LexMPC | None = None
+        # a policy action within the shield's own margins of a safe one (an MPC braking at
+        # exactly a_max, enforced as a_max - accel_margin) is projected, not overridden
+        self._override_band = cfg.accel_margin + cfg.tolerance
         if cfg.mode == "override":
             self._reference = LexMPC("strict", params=self.params, env=env,
                                      lead_brake_decel=cfg.lead_brake_decel, gap=cfg.gap,
@@ -851,7 +858,8 @@ class MPCShield(gym.Wrapper):
         active = abs(float(u[0]) - target) > self.config.tolerance
         executed = act
         reference_used = False
-        if active and self._reference is not None:
+        if active and self._reference is not None \
+                and abs(float(u[0]) - target) > self._override_band:
             # mode "override": the reference LexMPC's action, itself through the shield (it is
             # executed where the shield finds it safe, else the closest safe action to it): from
             # a state close to a bound its plan may creep on into the obstacle (LexMPC's stop

@@ -183,6 +183,27 @@ def test_override_mode_uses_the_strict_lexmpc() -> None:
     assert max(abs(i["accel"]) for i in infos) <= P.safety_accel + 1e-3
 
 
+def test_override_mode_projects_an_action_within_its_own_margins() -> None:
+    """A policy braking at exactly a_max, which the shield enforces as a_max - accel_margin, is
+    projected onto the margin (a correction of ~1e-4 m/s^2), not replaced by the reference
+    MPC's action: the override band is accel_margin + tolerance in a_1."""
+    env = _make(mode="override")
+    env.reset(seed=0, options={"scenario": "paper-fig4"})  # a person 30 m ahead at 11.11 m/s
+    base = env.unwrapped
+    step = float(base.config["max_jerk"]) * float(base.config["dt"])  # m/s^2 per unit action
+    corrections = []
+    for _ in range(25):
+        a = base.dynamics.accel
+        u = float(np.clip((-P.safety_accel - a) / step, -1.0, 1.0))
+        _, _, _, _, info = env.step(np.array([u], dtype=np.float32))
+        if info["speed"] > 3.0 and abs(a + P.safety_accel) < 1e-3:  # holding a_max
+            corrections.append(abs(info["shield_correction"]) * step)
+    assert len(corrections) >= 10
+    band = env.config.accel_margin + env.config.tolerance
+    assert max(corrections) <= band + 1e-6  # m/s^2; the reference would release the brake
+    assert min(corrections) > 0.0  # the margin is enforced: the shield acts
+
+
 @pytest.mark.parametrize("vec", ["dummy", "subproc"])
 def test_sb3_vector_envs(vec: str) -> None:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
