@@ -106,6 +106,14 @@ class _Model:
         if self.model is not None:
             self.model.update(sense=self.sense.copy())
 
+    def __getstate__(self) -> dict:
+        """Copies and pickles leave DAQP's model out (it cannot be copied): the copy sets up
+        its own at its first solve, from an empty working set (the results are certified and
+        polished, so they agree with the original's to round-off)."""
+        state = self.__dict__.copy()
+        state["model"] = None
+        return state
+
 
 class DaqpHierarchy:
     """The hierarchy E z = e, l <= C z <= u, then ``levels`` as DAQP models (built lazily).

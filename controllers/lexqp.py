@@ -1,4 +1,5 @@
-"""A small lexicographic QP solver: exact active-set levels (default) or proxsuite's dense QP.
+"""A small lexicographic QP solver: DAQP's hierarchy, certified (default), exact active-set levels
+(its fallback) or proxsuite's dense QP.
 
 A lexicographic program (LexP) ranks objectives: level 1 is minimised first, level 2 is then
 minimised without degrading level 1, and so on (the paper's eq. (1), after Hoang & Wieber's
@@ -30,9 +31,18 @@ How each solved level is fixed (so that later levels cannot degrade it):
   instead of a failure. Feasibility is decided from the computed violation, never from the QP
   solver's infeasibility flag (which is unreliable on these degenerate families).
 
-Speed: each level owns one QP object, created at its first use with the level's matrices (they
-depend on the structure alone) and afterwards given new vectors only. The default backend is the
-exact primal active-set method of :mod:`lexbus.controllers.active_set`, started at the current point
+Backends. The default, ``"daqp"``, solves the whole hierarchy in one DAQP call
+(:mod:`lexbus.controllers.daqp_hierarchy`), moves DAQP's regularised point onto the face of its
+active set and certifies it level by level (exact KKT checks, compiled:
+:mod:`lexbus.controllers.certificate`); a point that is not certified (a few in a thousand
+random states of the paper's LexPs) is solved again by the exact path below, so no result is
+worse than the exact path's. DAQP's working set carries over from solve to solve
+(``reset_warm_start`` forgets it), so results depend on the history at round-off (~1e-14).
+
+Speed of the exact path: each level owns one QP object, created at its first use with the
+level's matrices (they depend on the structure alone) and afterwards given new vectors only. The
+exact backend, ``"active_set"``, is the primal active-set method of
+:mod:`lexbus.controllers.active_set`, started at the current point
 (y = 0 in the level's null-space coordinates, slacks at the current violation: always feasible)
 with the working set of its previous solve and of the previous equality level. Why not proxsuite
 by default: on these degenerate levels it needed 1e4-1e5 iterations (0.2-10 s per plan of the
@@ -45,7 +55,8 @@ feasible. Every QP result is checked here (feasibility of the fixed bands, no de
 own objective) and rejected if it fails, keeping the previous, feasible point
 (``status == "inaccurate"``).
 
-Three things make the paper's hierarchies fast (``python -m lexbus.evaluation.perf mpc``):
+Three things make the paper's hierarchies fast on the exact path
+(``python -m lexbus.evaluation.perf mpc``):
 
 * **Runs of one-row equality tasks** (the N speed levels) are one active set,
   :func:`lexbus.controllers.active_set.solve_rank_one_chain`: each task's QP has rank-one curvature,
@@ -119,16 +130,13 @@ class LexSettings:
     """Numerical settings of :class:`LexQP`.
 
     Attributes:
-        backend: ``"active_set"`` (default: exact primal active set of
-            :mod:`lexbus.controllers.active_set` per level, warm-started with each level's
-            previous working set), ``"daqp"`` (the whole hierarchy in one DAQP call,
+        backend: ``"daqp"`` (default: the whole hierarchy in one DAQP call,
             :mod:`lexbus.controllers.daqp_hierarchy`, polished and certified level by level by
             :mod:`lexbus.controllers.certificate`; a result that is not certified is solved
-            again by the exact ``"active_set"`` path; not the default: its plan() median is
-            still ~1.4-1.6x the exact path's (interleaved, docs/performance.md), and a
-            fallback compiles the exact path's kernels at its first use anyway) or
-            ``"proxsuite"`` (proxsuite's dense QP per level, bounded iterations, results
-            checked).
+            again by the exact ``"active_set"`` path), ``"active_set"`` (the exact primal
+            active set of :mod:`lexbus.controllers.active_set` per level, warm-started with
+            each level's previous working set) or ``"proxsuite"`` (proxsuite's dense QP per
+            level, bounded iterations, results checked).
         eps_abs: proxsuite's absolute KKT accuracy.
         max_iter: proxsuite iteration bound per level (a level that runs out is checked and
             either accepted, if feasible and not worse, or rejected).
@@ -144,7 +152,7 @@ class LexSettings:
         certificate: tolerances of the polish and the optimality certificate (``"daqp"``).
     """
 
-    backend: Literal["active_set", "daqp", "proxsuite"] = "active_set"
+    backend: Literal["active_set", "daqp", "proxsuite"] = "daqp"
     eps_abs: float = 1e-10
     max_iter: int = 200
     band: float = 1e-9

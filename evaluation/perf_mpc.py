@@ -369,8 +369,8 @@ class BareDaqpLex:
 
 def run_lex_vs_daqp(n_states: int = 3000, seed: int = 0,
                     progress: bool = True) -> list[dict[str, Any]]:
-    """``LexMPC(policy).plan()`` for (3), (8), (10) on the default exact backend and on the
-    certified DAQP backend, against the bare DAQP hierarchy of the same problem
+    """``LexMPC(policy).plan()`` for (3), (8), (10) on the default backend (DAQP, certified)
+    and on the exact active-set backend, against the bare DAQP hierarchy of the same problem
     (:class:`BareDaqpLex`), interleaved state by state in one run; one row each with the
     medians / p99s and the ratios (targets: plan() median <= 1.5x the bare median, plan() p99
     <= 5x its own median)."""
@@ -380,10 +380,9 @@ def run_lex_vs_daqp(n_states: int = 3000, seed: int = 0,
     states = random_states(n_states, seed)
     rows: list[dict[str, Any]] = []
     policies = {"comfort": "(3)", "at_all_cost": "(8)", "strict": "(10)"}
-    daqp_settings = LexSettings(backend="daqp")
-    exact = {p: LexMPC(p) for p in policies}
-    ctrls = {p: LexMPC(p, settings=daqp_settings) for p in policies}
-    bares = {p: BareDaqpLex(LexMPC(p, settings=daqp_settings)) for p in policies}
+    exact = {p: LexMPC(p, settings=LexSettings(backend="active_set")) for p in policies}
+    ctrls = {p: LexMPC(p) for p in policies}
+    bares = {p: BareDaqpLex(LexMPC(p)) for p in policies}
     times: dict[str, list[list[float]]] = {p: [[], [], []] for p in policies}
     worst = dict.fromkeys(policies, 0.0)
     for s in states:
@@ -418,7 +417,8 @@ def run_lex_vs_daqp(n_states: int = 3000, seed: int = 0,
         if progress:
             print(f"  LexP {eq:5s} exact plan() median {row['exact_median_ms']:.3f} ms p99 "
                   f"{row['exact_p99_ms']:.3f} ms | daqp plan() median {row['median_ms']:.3f} ms"
-                  f" p99 {row['p99_ms']:.3f} ms | bare DAQP median {row['bare_median_ms']:.3f} ms "
+                  f" p99 {row['p99_ms']:.3f} ms max {row['max_ms']:.2f} ms | bare DAQP median "
+                  f"{row['bare_median_ms']:.3f} ms "
                   f"p99 {row['bare_p99_ms']:.3f} ms | median/bare {row['median_over_bare']:.2f}"
                   f" (target 1.5), p99/median {row['p99_over_median']:.2f} (target 5) | "
                   f"certified {row['certified']} fallback {row['fallback']} | bare DAQP off by "

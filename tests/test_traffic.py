@@ -190,11 +190,12 @@ def test_lexmpc_keeps_lateral_acceleration_below_comfort_on_a_curve() -> None:
 
 
 def test_curvature_fields_change_nothing_for_busdecel_plans() -> None:
-    mpc = LexMPC("strict")
+    # two planners with the same history: a warm-started solver's round-off depends on it
+    mpc, twin = LexMPC("strict"), LexMPC("strict")
     flat = CurvePreview.from_values(np.arange(0.0, 101.0, 10.0), np.zeros(11))
     for kw in ({}, {"obstacle": 25.0}, {"first_interval": 0.3, "obstacle": 40.0}):
         a = mpc.plan(11.11, 0.0, 11.11, **kw)
-        b = mpc.plan(11.11, 0.0, 11.11, curvature=flat, **kw)
+        b = twin.plan(11.11, 0.0, 11.11, curvature=flat, **kw)
         assert np.array_equal(a.accel, b.accel) and a.status == b.status
         # ... which is why add_curve_limits skips a straight preview: nothing else changes
         assert flat.cruise_speed(11.11, a.speed[0], mpc.params) == 11.11

@@ -81,7 +81,8 @@ def test_lexqp_starts_from_the_least_violating_candidate() -> None:
     # same as from the default start.
     levels = [Level("x2", np.array([[0.0, 1.0]]), "inequality"),
               Level("x1", np.array([[1.0, 0.0]]), "equality")]
-    qp = LexQP(2, ineq_matrix=np.array([[1.0, 0.0]]), levels=levels)
+    qp = LexQP(2, ineq_matrix=np.array([[1.0, 0.0]]), levels=levels,
+               settings=LexSettings(backend="active_set"))  # the exact path's starts
     args = (None, np.array([0.0]), np.array([1.0]),
             [(np.array([2.0]), np.array([np.inf])), np.array([3.0])])
     cold = qp.solve(*args)
