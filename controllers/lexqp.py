@@ -81,7 +81,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import proxsuite
@@ -426,6 +426,14 @@ class LexQP:
             raise ValueError(f"unknown backend {self.settings.backend!r}")
         self.stats = LexStats()
         self._exact: LexQP | None = None
+        # the stacked rows of solve_stacked: E, C, then each level's (start, stop, kind)
+        start = self.E.shape[0] + self.C.shape[0]
+        self._spans: list[tuple[int, int, bool]] = []
+        for level in self.levels:
+            stop = start + level.matrix.shape[0]
+            self._spans.append((start, stop, level.kind == "equality"))
+            start = stop
+        self.n_rows = start
         if self.settings.backend == "daqp":
             equality = [lv.kind == "equality" for lv in self.levels]
             mats = [lv.matrix for lv in self.levels]
@@ -626,6 +634,29 @@ class LexQP:
                 if lv.kind == "equality":
                     _vector(f"{lv.name}.target", v, v.size, finite=True)  # raises, naming it
         return self._solve(e, lo_h, hi_h, checked, initial_guess, t0)
+
+    def solve_stacked(self, lower: np.ndarray, upper: np.ndarray,
+                      initial_guess: Any = None) -> LexSolution:
+        """:meth:`solve` with every row's bounds stacked in one pair of vectors (no checks
+        but NaN): the rows of E (lower = upper = e), of C, then each level's (an equality
+        task's lower = upper = b), :attr:`n_rows` in all. The fast path of callers that build
+        the vectors from the problem's own structure (``LexMPC``); ``initial_guess`` as in
+        :meth:`solve`."""
+        t0 = time.perf_counter()
+        if lower.shape != (self.n_rows,) or upper.shape != (self.n_rows,):
+            raise ValueError(f"lower and upper must have shape ({self.n_rows},), got "
+                             f"{lower.shape} and {upper.shape}")
+        if self.settings.backend == "daqp":
+            return self._solve_daqp_stacked(lower, upper, initial_guess, t0)
+        return self._solve(*self._unstack(lower, upper), initial_guess, t0)
+
+    def _unstack(self, lower: np.ndarray, upper: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Any]]:
+        """(e, ineq_lower, ineq_upper, level_data) of stacked bounds (:meth:`solve_stacked`)."""
+        p, mC = self.E.shape[0], self.C.shape[0]
+        data: list[Any] = [lower[a:b] if eq else (lower[a:b], upper[a:b])
+                           for a, b, eq in self._spans]
+        return lower[:p], lower[p:p + mC], upper[p:p + mC], data
 
     def _hard_vectors(self, e: np.ndarray | None, lo_h: np.ndarray | None,
                       hi_h: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -846,11 +877,17 @@ class LexQP:
             else:
                 lows.append(data)
                 highs.append(data)
-        lower, upper = np.concatenate(lows), np.concatenate(highs)
+        return self._solve_daqp_stacked(np.concatenate(lows), np.concatenate(highs),
+                                        initial_guess, t0)
+
+    def _solve_daqp_stacked(self, lower: np.ndarray, upper: np.ndarray, initial_guess: Any,
+                            t0: float) -> LexSolution:
+        """The ``"daqp"`` backend on stacked bounds (:meth:`solve_stacked`)."""
         if np.isnan(lower).any() or np.isnan(upper).any():
             raise ValueError("eq_rhs, ineq_lower, ineq_upper and level data must be free of NaN")
-        if self.E.shape[0] and not self._E_full_rank:
-            self._equality_point(e)  # raises if E z = e has no solution
+        p = self.E.shape[0]
+        if p and not self._E_full_rank:
+            self._equality_point(lower[:p])  # raises if E z = e has no solution
         if initial_guess is not None and not callable(initial_guess):
             guess = np.asarray(initial_guess, float)
             if not (guess.shape == (self.n,) or (guess.ndim == 2 and guess.shape[1] == self.n)) \
@@ -874,7 +911,7 @@ class LexQP:
         stats.fallback += 1
         if callable(initial_guess):
             initial_guess = initial_guess()
-        sol = self._exact_solver()._solve(e, lo_h, hi_h, level_data, initial_guess, t0)
+        sol = self._exact_solver()._solve(*self._unstack(lower, upper), initial_guess, t0)
         sol.solve_time = time.perf_counter() - t0
         return sol
 

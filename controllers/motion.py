@@ -42,6 +42,15 @@ class AffineMotion:
     mid_speed: tuple[np.ndarray, np.ndarray, np.ndarray]
     accel: tuple[np.ndarray, np.ndarray, np.ndarray]
 
+    def __post_init__(self) -> None:
+        # the four maps of trajectory() as one matrix over [u, v0, a0]: one product per plan
+        maps = (self.accel, self.speed, self.position, self.mid_speed)
+        object.__setattr__(self, "_stacked", np.vstack(
+            [np.column_stack([Q, qv, qa]) for Q, qv, qa in maps]))
+        ends = np.cumsum([m[0].shape[0] for m in maps]).tolist()
+        object.__setattr__(self, "_slices", tuple(
+            slice(a, b) for a, b in zip([0] + ends[:-1], ends, strict=True)))
+
     @property
     def K(self) -> int:
         """Number of intervals."""
@@ -88,8 +97,11 @@ class AffineMotion:
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(accel, speed, position, mid_speed) at (u, v0, a0), in :class:`Plan`'s order
         (:meth:`lexbus.controllers.plan.Plan.from_trajectory`)."""
-        return tuple(self.evaluate(m, u, v0, a0)  # type: ignore[return-value]
-                     for m in (self.accel, self.speed, self.position, self.mid_speed))
+        x = np.empty(u.size + 2)
+        x[:-2] = u
+        x[-2], x[-1] = v0, a0
+        y = self._stacked @ x
+        return tuple(y[sl] for sl in self._slices)  # type: ignore[return-value]
 
 
 def interval_grid(T: float, N: int, first: float | None = None) -> np.ndarray:

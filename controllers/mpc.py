@@ -217,50 +217,86 @@ class _Formulation:
         self.solver = LexQP(
             n, eq_matrix=self.eq_row, ineq_matrix=C, levels=levels, settings=settings
         )
+        self._build_stacked()
+
+    def _build_stacked(self) -> None:
+        """The bound vectors of every row (E, C, the levels: :meth:`LexQP.solve_stacked`'s
+        order) as ``P - (cv v0 + ca a0)``, with P a constant except on the rows that read the
+        obstacle bound x_obs (the upper bounds of the hard obstacle rows and of the collision
+        level) and the desired speed (the speed levels' targets). Built from the same constants,
+        in the same arithmetic, as the rules they state: (5), (6), the policy's bounds and each
+        level's (module docstring)."""
+        p, m, K, n = self.params, self.motion, self.K, self.n
+        lo: list[np.ndarray] = [np.zeros(1)]
+        hi: list[np.ndarray] = [np.zeros(1)]
+        cv: list[np.ndarray] = [np.atleast_1d(self.eq_const[0])]
+        ca: list[np.ndarray] = [np.atleast_1d(self.eq_const[1])]
+        rows: dict[str, list[np.ndarray]] = {"x_obs": [], "v_des": [], "speed": [],
+                                             "comfort": []}
+        count = [1]
+
+        def block(name: str | None, b_lo: np.ndarray, b_hi: np.ndarray, b_cv: np.ndarray,
+                  b_ca: np.ndarray) -> None:
+            size = len(b_lo)
+            if name is not None:
+                rows[name].append(np.arange(count[0], count[0] + size))
+            lo.append(np.asarray(b_lo, float))
+            hi.append(np.asarray(b_hi, float))
+            cv.append(np.asarray(b_cv, float))
+            ca.append(np.asarray(b_ca, float))
+            count[0] += size
+
+        zeros_k, zeros_n = np.zeros(K), np.zeros(n)
+        n_speed = 2 * K - 1
+        block("speed", np.zeros(n_speed), np.full(n_speed, p.max_speed), self.speed_const_v,
+              self.speed_const_a)
+        if self.hard_accel:
+            block(None, np.full(n, self.accel_lo), np.full(n, self.accel_hi), zeros_n, zeros_n)
+        if self.jerk_rows:
+            jh = self.max_jerk * m.intervals
+            block(None, -jh, jh, zeros_k, self.jerk_const_a)
+        if self.hard_obstacle:
+            block("x_obs", np.full(K, -math.inf), zeros_k, *self.X_const)
+        for level in self.levels:
+            if level.name == "collision":
+                block("x_obs", np.full(K, -math.inf), zeros_k, *self.X_const)
+            elif level.name == "passenger":
+                block(None, *self._passenger_bounds, zeros_n, zeros_n)
+            elif level.name == "cjerk":
+                block(None, -self._cjerk_bound, self._cjerk_bound, zeros_k, self.jerk_const_a)
+            elif level.name == "comfort":
+                block("comfort", -self._comfort_bound, self._comfort_bound, zeros_n, zeros_n)
+            else:
+                k = self._speed_index[level.name]
+                block("v_des", np.zeros(1), np.zeros(1), self.V_const[0][k - 1 : k],
+                      self.V_const[1][k - 1 : k])
+        self._P_lo, self._P_hi = np.concatenate(lo), np.concatenate(hi)
+        self._cv, self._ca = np.concatenate(cv), np.concatenate(ca)
+        self._rows = {k: (np.concatenate(v) if v else np.zeros(0, dtype=np.intp))
+                      for k, v in rows.items()}
+        self._n_obs_blocks = len(rows["x_obs"])
+        if self._P_lo.size != self.solver.n_rows:
+            raise AssertionError("stacked bounds do not match the LexQP's rows")
 
     def solve(
         self, v0: float, a0: float, vdes: float, x_obs: np.ndarray, guess: np.ndarray | None,
         speed_bound: np.ndarray | None = None, comfort_bound: np.ndarray | None = None,
     ) -> LexSolution:
-        p = self.params
-        K, n = self.K, self.n
-        e = np.array([-(self.eq_const[0] * v0 + self.eq_const[1] * a0)])
-        sc = self.speed_const_v * v0 + self.speed_const_a * a0
-        lo = [-sc]
-        if speed_bound is None:
-            hi = [p.max_speed - sc]
-        else:  # per-point bounds (curve speed limits, controllers.curvature) below v_max
-            hi = [np.minimum(p.max_speed, speed_bound) - sc]
-        if self.hard_accel:
-            lo.append(np.full(n, self.accel_lo))
-            hi.append(np.full(n, self.accel_hi))
-        if self.jerk_rows:
-            jh = self.max_jerk * self.motion.intervals
-            jc = self.jerk_const_a * a0
-            lo.append(-jh - jc)
-            hi.append(jh - jc)
-        xc = self.X_const[0] * v0 + self.X_const[1] * a0
-        if self.hard_obstacle:
-            lo.append(np.full(K, -math.inf))
-            hi.append(x_obs - xc)
-        data: list[Any] = []
-        targets = vdes - (self.V_const[0] * v0 + self.V_const[1] * a0)  # v_k = v_des, (3)
-        for level in self.levels:
-            if level.name == "collision":
-                data.append((np.full(K, -math.inf), x_obs - xc))
-            elif level.name == "passenger":
-                data.append(self._passenger_bounds)
-            elif level.name == "cjerk":
-                jc = self.jerk_const_a * a0
-                data.append((-self._cjerk_bound - jc, self._cjerk_bound - jc))
-            elif level.name == "comfort":
-                if comfort_bound is None:
-                    data.append((-self._comfort_bound, self._comfort_bound))
-                else:  # per-point comfort bounds (on curves, controllers.curvature)
-                    data.append((-comfort_bound, comfort_bound))
-            else:
-                k = self._speed_index[level.name]
-                data.append(targets[k - 1 : k])
+        shift = self._cv * v0 + self._ca * a0
+        lo, hi = self._P_lo.copy(), self._P_hi.copy()
+        rows = self._rows
+        lo[rows["v_des"]] = vdes  # v_k = v_des, (3)
+        hi[rows["v_des"]] = vdes
+        if self._n_obs_blocks == 1:
+            hi[rows["x_obs"]] = x_obs
+        elif self._n_obs_blocks:
+            hi[rows["x_obs"]] = np.concatenate([x_obs] * self._n_obs_blocks)
+        if speed_bound is not None:  # per-point bounds (curve speed limits) below v_max
+            hi[rows["speed"]] = np.minimum(self.params.max_speed, speed_bound)
+        if comfort_bound is not None and rows["comfort"].size:  # per-point, on curves
+            lo[rows["comfort"]] = -comfort_bound
+            hi[rows["comfort"]] = comfort_bound
+
         def candidates() -> np.ndarray | None:
             # candidate starts for the slack levels of the exact path; the solver keeps the
             # best (the DAQP backend needs none and calls this only when it falls back)
@@ -269,10 +305,7 @@ class _Formulation:
                 return np.vstack(([guess] if guess is not None else []) + starts)
             return guess
 
-        # The vectors are built here from this formulation's own structure: the solver's
-        # shape checks are skipped (it still rejects NaN).
-        return self.solver.solve(e, np.concatenate(lo), np.concatenate(hi), data, candidates,
-                                 check=False)
+        return self.solver.solve_stacked(lo - shift, hi - shift, candidates)
 
     def to_plan(
         self,

@@ -316,22 +316,18 @@ class BareDaqpLex:
         f = mpc._formulation(mpc.policy, interval_grid(mpc.params.T, mpc.params.N))
         solver = f.solver
         captured: list[tuple[np.ndarray, np.ndarray]] = []
-        original = solver._solve_daqp
+        original = solver._solve_daqp_stacked
 
-        def spy(e, lo_h, hi_h, data, guess, t0):  # type: ignore[no-untyped-def]
-            lows, highs = [e, lo_h], [e, hi_h]
-            for level, d in zip(solver.levels, data, strict=True):
-                lows.append(d[0] if level.kind == "inequality" else d)
-                highs.append(d[1] if level.kind == "inequality" else d)
-            captured.append((np.concatenate(lows), np.concatenate(highs)))
-            return original(e, lo_h, hi_h, data, guess, t0)
+        def spy(lower, upper, guess, t0):  # type: ignore[no-untyped-def]
+            captured.append((lower.copy(), upper.copy()))
+            return original(lower, upper, guess, t0)
 
-        solver._solve_daqp = spy
+        solver._solve_daqp_stacked = spy
         base = np.array([5.0, -0.5, 11.11, 40.0])
         probes = [base] + [base + np.eye(4)[i] for i in range(4)]
         for v0, a0, vdes, x in probes:
             mpc.plan(float(v0), float(a0), float(vdes), float(x))
-        del solver._solve_daqp
+        del solver._solve_daqp_stacked
         (lo0, hi0), diffs = captured[0], captured[1:]
 
         def affine(vec0: np.ndarray, i: int) -> np.ndarray:

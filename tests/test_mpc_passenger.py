@@ -205,13 +205,14 @@ def test_option_values_are_stored_as_floats() -> None:
         LexMPC("strict", jerk_first=True)  # the experimental option is gone
 
 
-def test_changed_options_do_not_reuse_a_cached_formulation(plain) -> None:
+def test_changed_options_do_not_reuse_a_cached_formulation() -> None:
     mpc = LexMPC("strict", **OPTIONS)
     assert "passenger" in mpc.plan(V, 0.0, V, 40.0).levels
     mpc.passenger_accel = mpc.comfort_jerk = None
     again = mpc.plan(V, 0.0, V, 40.0)
     assert "passenger" not in again.levels
-    np.testing.assert_array_equal(again.accel, plain["strict"].plan(V, 0.0, V, 40.0).accel)
+    # a fresh plain planner: the same (empty) solver history, so the same plan bit for bit
+    np.testing.assert_array_equal(again.accel, LexMPC("strict").plan(V, 0.0, V, 40.0).accel)
 
 
 # ------------------------------------------------------------------ benchmark row
