@@ -2,6 +2,8 @@
 # the DAgger net of agent-train.yaml:
 #   python -m lexbus.training.residual --config training/pretrained/agent-train.yaml --out runs/agent-dagger
 #   python -m lexbus.training.finetune --config training/pretrained/agent-finetune.yaml --out runs/agent
+# The shipped net is the run's checkpoint at 151,552 steps (runs/agent/checkpoints/agent-151552.npz),
+# chosen on the validation seeds (docs/performance.md, "RL fine-tuning").
 # Fields of lexbus.training.finetune.FinetuneConfig; episodes from the train seeds of the five
 # target suites, in the agent's shield (override). Reward: lexbus.training.finetune.PassengerReward.
 init: runs/agent-dagger
