@@ -193,6 +193,17 @@ class _Tables:
                        np.ascontiguousarray(b.lead[:m]))
 
 
+def level_spans(first: int, level_matrices: Sequence[np.ndarray], equality: Sequence[bool]
+                ) -> tuple[tuple[int, int, bool], ...]:
+    """Each level's rows (start, stop, is_equality_task) in the stacked rows E, C, the levels,
+    the levels starting at row ``first`` (the number of rows of E and C)."""
+    spans = []
+    for M, eq in zip(level_matrices, equality, strict=True):
+        spans.append((first, first + M.shape[0], bool(eq)))
+        first += M.shape[0]
+    return tuple(spans)
+
+
 @dataclass(frozen=True)
 class Blocks:
     """The stacked rows of a hierarchy, their grouping and what the checks precompute.
@@ -233,13 +244,9 @@ class Blocks:
     def build(E: np.ndarray, C: np.ndarray, level_matrices: Sequence[np.ndarray],
               equality: Sequence[bool]) -> Blocks:
         """Stack E, C and the level matrices."""
-        start = E.shape[0] + C.shape[0]
-        spans = []
-        for M, eq in zip(level_matrices, equality, strict=True):
-            spans.append((start, start + M.shape[0], bool(eq)))
-            start += M.shape[0]
+        spans = level_spans(E.shape[0] + C.shape[0], level_matrices, equality)
         A = np.vstack([E, C, *level_matrices]).astype(float)
-        return Blocks(A, E.shape[0], C.shape[0], tuple(spans))
+        return Blocks(A, E.shape[0], C.shape[0], spans)
 
     def __post_init__(self) -> None:
         self._derive(1e-10)

@@ -93,6 +93,7 @@ from lexbus.controllers.certificate import (
     CertificateSettings,
     bound_scale,
     certify,
+    level_spans,
     polish,
 )
 from lexbus.controllers.daqp_hierarchy import DaqpHierarchy, DaqpSettings
@@ -426,17 +427,13 @@ class LexQP:
             raise ValueError(f"unknown backend {self.settings.backend!r}")
         self.stats = LexStats()
         self._exact: LexQP | None = None
-        # the stacked rows of solve_stacked: E, C, then each level's (start, stop, kind)
-        start = self.E.shape[0] + self.C.shape[0]
-        self._spans: list[tuple[int, int, bool]] = []
-        for level in self.levels:
-            stop = start + level.matrix.shape[0]
-            self._spans.append((start, stop, level.kind == "equality"))
-            start = stop
-        self.n_rows = start
+        equality = [lv.kind == "equality" for lv in self.levels]
+        mats = [lv.matrix for lv in self.levels]
+        # the stacked rows of solve_stacked: E, C, then each level's (start, stop, equality)
+        first = self.E.shape[0] + self.C.shape[0]
+        self._spans = level_spans(first, mats, equality)
+        self.n_rows = self._spans[-1][1] if self._spans else first
         if self.settings.backend == "daqp":
-            equality = [lv.kind == "equality" for lv in self.levels]
-            mats = [lv.matrix for lv in self.levels]
             self._blocks = Blocks.build(self.E, self.C, mats, equality)
             self._daqp = DaqpHierarchy(self.E, self.C, mats, equality, self.settings.daqp)
             if self.E.shape[0]:

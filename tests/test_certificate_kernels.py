@@ -166,7 +166,7 @@ def _pair(name: str) -> tuple[LexMPC, LexMPC]:
     if name not in _MPC:
         policy, kwargs = VARIANTS[name]
         _MPC[name] = (LexMPC(policy, settings=LexSettings(backend="daqp"), **kwargs),
-                      LexMPC(policy, **kwargs))
+                      LexMPC(policy, settings=LexSettings(backend="active_set"), **kwargs))
     return _MPC[name]
 
 

@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from lexbus.bus_env.params import BusParams
+from lexbus.controllers.lexqp import LexSettings
 from lexbus.controllers.motion import AffineMotion, interval_grid
 from lexbus.controllers.mpc import LeadVehicle, LexMPC, lead_vehicle_bound
 from lexbus.evaluation.check_daqp import lex_worse
@@ -46,11 +47,17 @@ def _check_hard_constraints(plan, params: BusParams, accel_limit: float | None,
 
 
 # ------------------------------------------------------------------ reference plans
+@pytest.mark.parametrize("backend", ["default", "active_set"])
 @pytest.mark.parametrize("case", _reference_cases(), ids=lambda c: c["id"])
-def test_matches_independent_reference(case: dict, planners: dict[str, LexMPC]) -> None:
-    """Every acceleration within 1e-7 m/s^2 of the reference solver (issue asks for 1e-3)."""
+def test_matches_independent_reference(case: dict, backend: str,
+                                       planners: dict[str, LexMPC]) -> None:
+    """Every acceleration within 1e-7 m/s^2 of the reference solver (issue asks for 1e-3), on
+    the default backend and on the exact path alone (the default's fallback)."""
     inp = case["inputs"]
-    plan = planners[POLICY_OF_PROBLEM[inp["problem"]]].plan(
+    policy = POLICY_OF_PROBLEM[inp["problem"]]
+    mpc = planners[policy] if backend == "default" else \
+        LexMPC(policy, settings=LexSettings(backend="active_set"))
+    plan = mpc.plan(
         inp["v0"], inp["a0"], inp["vdes"], inp["x_obs"])
     assert plan.status == "optimal"
     np.testing.assert_allclose(plan.accel[1:], case["a"], atol=1e-7)

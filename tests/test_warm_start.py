@@ -95,14 +95,18 @@ def test_lexqp_starts_from_the_least_violating_candidate() -> None:
 
 
 # --------------------------------------------------------------------------- LexMPC: same plans
+# the exact path (the default's fallback): the candidate starts and the rank-one chain are its
+EXACT = LexSettings(backend="active_set")
+
+
 @pytest.fixture(scope="module")
 def planners() -> dict[str, LexMPC]:
-    return {p: LexMPC(p) for p in ("strict", "at_all_cost", "comfort")}
+    return {p: LexMPC(p, settings=EXACT) for p in ("strict", "at_all_cost", "comfort")}
 
 
 @pytest.fixture(scope="module")
 def generic() -> dict[str, LexMPC]:
-    return {p: LexMPC(p, settings=LexSettings(rank_one=False))
+    return {p: LexMPC(p, settings=LexSettings(backend="active_set", rank_one=False))
             for p in ("strict", "at_all_cost", "comfort")}
 
 
